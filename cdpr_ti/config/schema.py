@@ -1,0 +1,242 @@
+"""The one configuration tree shared by every cdpr-ti command.
+
+Units are SI throughout: metres, radians, seconds, kilograms, newtons.
+Poses are 6-vectors ``(x, y, z, alpha, beta, gamma)``: position of the
+platform frame origin in the world frame and Z-Y-X Euler angles, i.e.
+``R = Rz(gamma) @ Ry(beta) @ Rx(alpha)``.
+
+Every model forbids unknown keys, so a typo is an error naming the field.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class Mechanism(Section):
+    """The robot: frame, platform, ropes and their limits (paper Table 1)."""
+
+    dof: Literal["spatial", "planar"] = Field(
+        "spatial",
+        description="'spatial': 6-DOF; 'planar': 3-DOF in the vertical x-z plane (x, z, rotation beta about y).",
+    )
+    anchors: list[Vec3] = Field(description="Nominal winch exit points A_i in the world frame, m; one per rope.")
+    attachments: list[Vec3] = Field(description="Platform attachment points B_i in the platform frame, m; one per rope.")
+    mass: Positive = Field(6.0, description="Platform mass, kg.")
+    inertia: Annotated[list[Vec3], Field(min_length=3, max_length=3)] = Field(
+        description="Platform inertia tensor about the centre of mass in platform axes, kg m^2 (3x3, symmetric positive definite)."
+    )
+    center_of_mass: Vec3 = Field([0.0, 0.0, 0.0], description="Centre of mass in the platform frame, m.")
+    gravity: Vec3 = Field([0.0, 0.0, -9.81], description="Gravitational acceleration in the world frame, m/s^2.")
+    rope_stiffness: Positive = Field(1.0e4, description="Rope stiffness k, N/m.")
+    rope_damping: NonNegative = Field(1.0e3, description="Rope internal damping c, N s/m.")
+    platform_linear_damping: NonNegative = Field(
+        0.0, description="Viscous damping on the platform velocity (the 'c p_dot' of Eq. 4), N s/m. 0: none."
+    )
+    platform_angular_damping: NonNegative = Field(0.0, description="Viscous damping on the angular velocity, N m s/rad.")
+    initial_pose: Vec6 = Field([0.0, 0.0, 0.75, 0.0, 0.0, 0.0], description="Pos0, m and rad.")
+    pose_bounds: Vec6 = Field(
+        [0.8, 0.8, 0.8, 1.0471975511965976, 1.0471975511965976, 1.0471975511965976],
+        description="Pos_b: a drive must stay inside Pos0 +- Pos_b, m and rad (each > 0).",
+    )
+    tension_min: NonNegative = Field(10.0, description="F_min, N.")
+    tension_max: Positive = Field(150.0, description="F_max, N.")
+    target_pretension: NonNegative = Field(20.0, description="Pretension aimed at in every rope at Pos0, N.")
+    pretension_margin: NonNegative = Field(
+        5.0,
+        description="The pretension is kept inside [F_min + margin, F_max - margin], N, so a drive does not start on a bound.",
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Mechanism":
+        n = len(self.anchors)
+        if len(self.attachments) != n:
+            raise ValueError(f"mechanism.attachments has {len(self.attachments)} points but mechanism.anchors has {n}")
+        dofs = 3 if self.dof == "planar" else 6
+        if n < dofs + 1:
+            raise ValueError(f"a {self.dof} robot needs at least {dofs + 1} ropes (redundantly constrained), got {n}")
+        if any(b <= 0 for b in self.pose_bounds):
+            raise ValueError(f"mechanism.pose_bounds must all be > 0, got {self.pose_bounds}")
+        if not self.tension_min + 2 * self.pretension_margin < self.tension_max:
+            raise ValueError(
+                "need tension_min + 2 * pretension_margin < tension_max, got "
+                f"{self.tension_min} + 2 * {self.pretension_margin} >= {self.tension_max}"
+            )
+        inertia = np.asarray(self.inertia)
+        if not np.allclose(inertia, inertia.T) or np.linalg.eigvalsh(inertia).min() <= 0:
+            raise ValueError("mechanism.inertia must be symmetric positive definite")
+        if self.dof == "planar":
+            pts = np.asarray(self.anchors + self.attachments)
+            if np.abs(pts[:, 1]).max() > 0 or self.initial_pose[1] != 0 or any(self.initial_pose[i] for i in (3, 5)):
+                raise ValueError(
+                    "a planar robot lives in the x-z plane: anchors, attachments and initial_pose need y = 0 "
+                    "and alpha = gamma = 0"
+                )
+        return self
+
+    @property
+    def num_cables(self) -> int:
+        return len(self.anchors)
+
+
+class Randomization(Section):
+    """How the unknown anchors of simulated robots are drawn."""
+
+    cube_edge: NonNegative = Field(
+        0.5, description="d_rnd: each anchor is drawn uniformly in a cube of this edge centred on its nominal point, m."
+    )
+    seed: int = Field(0, description="Seed of the numpy generator that draws anchors.")
+    redraw: Literal["never", "reset"] = Field(
+        "never", description="'never': anchors fixed for the life of the simulator; 'reset': redrawn on every episode reset."
+    )
+    on_infeasible: Literal["redraw", "flag"] = Field(
+        "redraw",
+        description="A drawn robot without a feasible pretension is redrawn ('redraw') or kept, frozen and flagged ('flag').",
+    )
+    max_redraws: Annotated[int, Field(ge=1)] = Field(100, description="Give up after this many redraws of one robot.")
+
+
+class Simulation(Section):
+    """Numerics of the batched simulator."""
+
+    arch: Literal["cpu", "cuda", "auto"] = Field(
+        "cpu", description="Taichi backend. 'auto' takes CUDA when torch sees a GPU, else CPU."
+    )
+    precision: Literal["f32", "f64"] = Field("f64", description="Floating-point precision of the simulation state.")
+    integrator: Literal["rosenbrock2", "linear_implicit", "semi_implicit"] = Field(
+        "rosenbrock2",
+        description="'rosenbrock2': Verwer's two-stage L-stable Rosenbrock method (second order, one 6x6 "
+        "factorization per substep); 'linear_implicit': one Newton step of backward Euler on velocities (first "
+        "order); 'semi_implicit': symplectic Euler (explicit; needs substeps of <~ 1.8 ms on the paper robot).",
+    )
+    substeps: Annotated[int, Field(ge=1, le=10000)] = Field(2, description="Integrator substeps per control step.")
+    length_profile: Literal["ramp", "hold"] = Field(
+        "ramp",
+        description="How a rope command moves within a control step: 'ramp' at constant winch speed, or 'hold' "
+        "(the whole change applied at the start of the step).",
+    )
+    damping_rate: Literal["elongation", "geometric"] = Field(
+        "geometric",
+        description="What rope damping acts on: the total elongation rate (includes the winch speed) or only "
+        "the geometric rate dL/dt.",
+    )
+    rope_law: Literal["kelvin_voigt", "smooth"] = Field(
+        "kelvin_voigt",
+        description="'kelvin_voigt': Eq. 2, f = max(0, k e + c de/dt) for e > 0, else 0; 'smooth': the damping "
+        "term is faded in over the first smooth_elongation of stretch, making f continuous at slack/snap.",
+    )
+    smooth_elongation: Positive = Field(1.0e-4, description="Fade-in length of the 'smooth' rope law, m.")
+    max_speed: Positive = Field(
+        50.0, description="A robot faster than this (m/s or rad/s), or with a non-finite state, is frozen and flagged unstable."
+    )
+    fast_math: bool = Field(False, description="Taichi fast_math (lower-precision sqrt on CUDA).")
+
+
+class Observation(Section):
+    """What the agent sees each step. Pose and tension entries are scaled to [-1, 1] over the valid range."""
+
+    history: Annotated[int, Field(ge=0, le=64)] = Field(
+        0, description="Number of past observation frames appended to the current one."
+    )
+    include_actions: bool = Field(False, description="Append the previous normalized action(s) to each frame.")
+    include_rope_commands: bool = Field(
+        False, description="Append the cumulative rope command d (scaled by pose_bounds[0]) to each frame."
+    )
+
+
+class Environment(Section):
+    """The RL interface over the simulator (paper Section 3.1, Table 2)."""
+
+    control_period: Positive = Field(0.025, description="Ts: time between agent actions, s.")
+    episode_duration: Positive = Field(5.0, description="Tf: episode length, s (Tf/Ts steps, then truncation).")
+    action_bound: Positive = Field(0.003, description="A normalized action of +-1 reels +-this much rope per step, m.")
+    target: Vec3 = Field([0.8, 0.0, 0.75], description="Target position of the platform frame origin for the reward, m.")
+    termination: Literal["train", "drive"] = Field(
+        "train",
+        description="'train': an episode ends only when a tension exceeds F_max; 'drive': also when a tension falls "
+        "below F_min or the pose leaves Pos0 +- Pos_b.",
+    )
+    observation: Observation = Field(default_factory=Observation)
+
+    @property
+    def max_steps(self) -> int:
+        return max(1, round(self.episode_duration / self.control_period))
+
+
+class PaperReward(Section):
+    """Eq. 6 exactly as printed: k1/(||p - p_t|| + delta) - sum_j exp(k_j |p_j - p_t,j|) - k5 exp(-||F - F_t||)."""
+
+    k1: float = 100.0
+    k2: float = 20.0
+    k3: float = 20.0
+    k4: float = 20.0
+    k5: float = 20.0
+    delta: Positive = Field(0.1, description="The small value in the first term, m.")
+    tension_target: float = Field(20.0, description="F_target in every rope, N.")
+
+
+class ShapedReward(Section):
+    """The default reward: progress toward the target while tensions stay in a comfortable band.
+
+    r = progress * (dist_before - dist_after) / action_bound
+        - distance * dist_after / dist_initial
+        - tension * mean_i(band violation of rope i) / band_scale
+        - orientation * ||(alpha, beta, gamma)||^2
+        - termination on the terminating step.
+    The band is [F_min + band_margin, F_max - band_margin].
+    """
+
+    progress: float = 1.0
+    distance: float = 0.1
+    tension: float = 1.0
+    band_margin: NonNegative = Field(5.0, description="N.")
+    band_scale: Positive = Field(10.0, description="N.")
+    orientation: float = 1.0
+    termination: float = 50.0
+
+
+class Reward(Section):
+    kind: Literal["shaped", "paper"] = Field("shaped", description="'paper': Eq. 6 as printed; 'shaped': the default.")
+    paper: PaperReward = Field(default_factory=PaperReward)
+    shaped: ShapedReward = Field(default_factory=ShapedReward)
+
+
+class Compensator(Section):
+    """Proportional tension compensator (Section 3.3): reels in k_p (F_spec - F) where F < F_spec."""
+
+    mode: Literal["off", "drive", "always"] = Field(
+        "drive", description="Applied when termination is 'drive' (paper), always, or never."
+    )
+    set_point: NonNegative = Field(20.0, description="F_spec, N. Keep it above F_min so it acts before a drive ends.")
+    gain: NonNegative = Field(1.0e-4, description="k_p, m of rope reeled in per N of deficit per control step.")
+    max_step: Positive = Field(0.003, description="Limit on the compensator's command per control step, m.")
+
+
+class Config(Section):
+    """Root of the configuration tree."""
+
+    mechanism: Mechanism
+    randomization: Randomization = Field(default_factory=Randomization)
+    simulation: Simulation = Field(default_factory=Simulation)
+    environment: Environment = Field(default_factory=Environment)
+    reward: Reward = Field(default_factory=Reward)
+    compensator: Compensator = Field(default_factory=Compensator)
+
+    @model_validator(mode="after")
+    def _nominal_geometry_is_drivable(self) -> "Config":
+        from cdpr_ti.sim.geometry import check_nominal_geometry
+
+        check_nominal_geometry(self.mechanism)
+        return self

@@ -1,0 +1,160 @@
+"""The driving task over a :class:`BatchSim`: observations, compensator, reward and termination, batched.
+
+No autoreset here: :class:`cdpr_ti.envs.vector.CDPRVectorEnv` and :class:`cdpr_ti.envs.single.CDPREnv`
+put the gymnasium conventions on top. Arrays are numpy, first axis = robot.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cdpr_ti.config import Config
+from cdpr_ti.sim.batch import BatchSim
+from cdpr_ti.sim.geometry import active_axes
+from cdpr_ti.sim.model import RUNNING
+
+
+def compensator_command(cfg: Config, tension: np.ndarray) -> np.ndarray:
+    """Section 3.3: rope reeled in (m) per control step, gain * (F_spec - F) where F < F_spec, else 0. (N, n)."""
+    comp = cfg.compensator
+    deficit = np.maximum(comp.set_point - tension, 0.0)
+    return np.minimum(comp.gain * deficit, comp.max_step)
+
+
+def compensator_active(cfg: Config) -> bool:
+    mode = cfg.compensator.mode
+    return mode == "always" or (mode == "drive" and cfg.environment.termination == "drive")
+
+
+def paper_reward(cfg: Config, position: np.ndarray, tension: np.ndarray) -> np.ndarray:
+    """Eq. 6 as printed, per robot. position (N, 3) m, tension (N, n) N."""
+    p = cfg.reward.paper
+    target = np.asarray(cfg.environment.target)
+    dist = np.linalg.norm(position - target, axis=1)
+    err = np.abs(position - target)
+    return (
+        p.k1 / (dist + p.delta)
+        - (np.exp(p.k2 * err[:, 0]) + np.exp(p.k3 * err[:, 1]) + np.exp(p.k4 * err[:, 2]))
+        - p.k5 * np.exp(-np.linalg.norm(tension - p.tension_target, axis=1))
+    )
+
+
+def shaped_reward(cfg: Config, dist_before, dist_after, dist_initial, euler, tension, terminated) -> np.ndarray:
+    """The default reward (see :class:`cdpr_ti.config.schema.ShapedReward`), per robot."""
+    s, mech = cfg.reward.shaped, cfg.mechanism
+    lo, hi = mech.tension_min + s.band_margin, mech.tension_max - s.band_margin
+    band = (np.maximum(lo - tension, 0.0) + np.maximum(tension - hi, 0.0)).mean(axis=1) / s.band_scale
+    return (
+        s.progress * (dist_before - dist_after) / cfg.environment.action_bound
+        - s.distance * dist_after / np.maximum(dist_initial, 1e-9)
+        - s.tension * band
+        - s.orientation * (euler**2).sum(axis=1)
+        - s.termination * terminated
+    )
+
+
+class DriveTask:
+    """N robots driven toward ``environment.target``; see the README for the observation layout."""
+
+    def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None):
+        self.cfg = cfg
+        self.num_envs = num_envs
+        self.sim = BatchSim(cfg, num_envs, anchors=anchors)
+        self.given_anchors = anchors is not None
+        mech, env = cfg.mechanism, cfg.environment
+        self.n = mech.num_cables
+        self.axes = list(active_axes(mech.dof))
+        self.pose0 = np.asarray(mech.initial_pose, dtype=float)
+        self.pose_bounds = np.asarray(mech.pose_bounds, dtype=float)
+        self.target = np.asarray(env.target, dtype=float)
+        self.max_steps = env.max_steps
+        obs = env.observation
+        self.frame_dim = len(self.axes) + self.n * (1 + obs.include_rope_commands + obs.include_actions)
+        self.obs_dim = self.frame_dim * (1 + obs.history)
+        self.frames = np.zeros((num_envs, 1 + obs.history, self.frame_dim), dtype=np.float32)
+        self.last_action = np.zeros((num_envs, self.n))
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.dist = np.zeros(num_envs)
+        self.dist_initial = np.linalg.norm(self.pose0[:3] - self.target)
+        self.compensate = compensator_active(cfg)
+
+    # -- observation ------------------------------------------------------------------------------
+    def frame(self, pose: np.ndarray, tension: np.ndarray) -> np.ndarray:
+        """(N, frame_dim): pose offset / Pos_b on the active axes, tensions mapped [F_min, F_max] -> [-1, 1], extras."""
+        mech, obs = self.cfg.mechanism, self.cfg.environment.observation
+        rel = ((pose - self.pose0) / self.pose_bounds)[:, self.axes]
+        mid, half = 0.5 * (mech.tension_max + mech.tension_min), 0.5 * (mech.tension_max - mech.tension_min)
+        parts = [rel, (tension - mid) / half]
+        if obs.include_rope_commands:
+            parts.append(self.sim.rope_command / self.pose_bounds[0])
+        if obs.include_actions:
+            parts.append(self.last_action)
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    def observation(self) -> np.ndarray:
+        return self.frames.reshape(self.num_envs, -1).copy()
+
+    def _push(self, frame: np.ndarray, reset_mask: np.ndarray) -> None:
+        self.frames[:, 1:] = self.frames[:, :-1].copy()
+        self.frames[:, 0] = frame
+        self.frames[reset_mask] = frame[reset_mask][:, None, :]
+
+    # -- episode ----------------------------------------------------------------------------------
+    def reset(self, mask: np.ndarray | None = None, seed: int | None = None, anchors: np.ndarray | None = None) -> None:
+        """Reset robots in ``mask`` (all if None): new anchors if given or configured, then Pos0 at rest."""
+        mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if seed is not None:
+            self.sim.rng = np.random.default_rng(seed)
+        if anchors is not None:
+            self.sim.set_anchors(anchors, mask)
+        elif not self.given_anchors and (self.cfg.randomization.redraw == "reset" or seed is not None):
+            self.sim.redraw_anchors(mask)
+        self.sim.reset(mask)
+        self.steps[mask] = 0
+        self.last_action[mask] = 0.0
+        pose = self.sim.pose
+        self.dist[mask] = np.linalg.norm(pose[mask, :3] - self.target, axis=1)
+        self._push(self.frame(pose, self.sim.tension), mask)
+
+    def step(self, action: np.ndarray, frozen: np.ndarray | None = None):
+        """One control step. action (N, n) in [-1, 1]; robots in ``frozen`` get no command.
+
+        Returns reward (N,), terminated (N,), truncated (N,) and an info dict of (N, ...) arrays.
+        """
+        action = np.clip(np.asarray(action, dtype=float).reshape(self.num_envs, self.n), -1.0, 1.0)
+        delta = action * self.cfg.environment.action_bound
+        before = self.sim.tension
+        if self.compensate:
+            delta = delta + compensator_command(self.cfg, before)
+        if frozen is not None:
+            delta[frozen] = 0.0
+        self.sim.step(delta)
+        self.last_action = action
+        self.steps += 1
+        pose, tension, status = self.sim.pose, self.sim.tension, self.sim.status
+        mech = self.cfg.mechanism
+        over = (tension > mech.tension_max).any(axis=1)
+        under = (tension < mech.tension_min).any(axis=1)
+        outside = (np.abs(pose - self.pose0) > self.pose_bounds)[:, self.axes].any(axis=1)
+        failed = status != RUNNING
+        if self.cfg.environment.termination == "drive":
+            terminated = over | under | outside | failed
+        else:
+            terminated = over | failed
+        truncated = (self.steps >= self.max_steps) & ~terminated
+        dist = np.linalg.norm(pose[:, :3] - self.target, axis=1)
+        if self.cfg.reward.kind == "paper":
+            reward = paper_reward(self.cfg, pose[:, :3], tension)
+        else:
+            reward = shaped_reward(self.cfg, self.dist, dist, self.dist_initial, pose[:, 3:], tension, terminated)
+        self.dist = dist
+        self._push(self.frame(pose, tension), np.zeros(self.num_envs, dtype=bool))
+        info = {
+            "pose": pose,
+            "tension": tension,
+            "rope_command": self.sim.rope_command,
+            "delta": delta,
+            "status": status,
+            "valid": ~(over | under | outside | failed),
+        }
+        return reward.astype(np.float64), terminated, truncated, info

@@ -1,0 +1,279 @@
+"""Taichi kernel for one control step of a batch of CDPRs: all substeps fused into one launch.
+
+The algorithm is the one spelled out in :mod:`cdpr_ti.sim.reference` (the numpy reference), on the
+packed arrays of :mod:`cdpr_ti.sim.model`. Everything shared by the batch is baked into the kernel
+as compile-time constants; only ``state`` (N, 14 + 2n), ``params`` (N, 4n) and ``delta`` (N, n)
+cross the Python boundary. Pure numerics: no I/O, no allocation per call.
+"""
+
+import math
+
+import taichi as ti
+
+from cdpr_ti.sim.model import RUNNING, UNSTABLE, RobotModel
+
+GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # ROS2 (Verwer et al. 1999)
+
+
+def build_step_kernel(model: RobotModel, dtype):
+    """Return ``step(state, params, delta)`` compiled for this model and dtype (ti.f32 / ti.f64)."""
+    n, S = model.num_cables, model.substeps
+    lay = model.layout
+    D0, F0, ST = lay.D.start, lay.F.start, lay.STATUS
+    A0, R0 = lay.ANCHORS.start, lay.REST.start
+    h = model.dt
+    gh = {"rosenbrock2": GAMMA * h, "linear_implicit": h, "semi_implicit": 0.0}[model.integrator]
+    method = model.integrator
+    ramp = model.length_profile == "ramp"
+    total_rate = model.damping_rate == "elongation"
+    smooth = model.rope_law == "smooth"
+    inv_ts = 1.0 / model.control_period
+    inv_substeps = 1.0 / S
+    m, k, c = model.mass, model.stiffness, model.damping
+    cl, ca = model.linear_damping, model.angular_damping
+    g = [float(x) for x in model.gravity]
+    inertia = [[float(x) for x in row] for row in model.inertia]
+    B = [[float(x) for x in row] for row in model.attachments_com]
+    active = [j in model.axes for j in range(6)]
+    inv_es = 1.0 / model.smooth_elongation
+    vmax = model.max_speed
+
+    vec3 = ti.types.vector(3, dtype)
+    vec6 = ti.types.vector(6, dtype)
+    vecn = ti.types.vector(n, dtype)
+    mat3 = ti.types.matrix(3, 3, dtype)
+    mat6 = ti.types.matrix(6, 6, dtype)
+    matn3 = ti.types.matrix(n, 3, dtype)
+    matn6 = ti.types.matrix(n, 6, dtype)
+
+    @ti.func
+    def rotation(q: ti.template()) -> mat3:
+        return mat3(
+            [
+                [1 - 2 * (q[2] * q[2] + q[3] * q[3]), 2 * (q[1] * q[2] - q[0] * q[3]), 2 * (q[1] * q[3] + q[0] * q[2])],
+                [2 * (q[1] * q[2] + q[0] * q[3]), 1 - 2 * (q[1] * q[1] + q[3] * q[3]), 2 * (q[2] * q[3] - q[0] * q[1])],
+                [2 * (q[1] * q[3] - q[0] * q[2]), 2 * (q[2] * q[3] + q[0] * q[1]), 1 - 2 * (q[1] * q[1] + q[2] * q[2])],
+            ]
+        )
+
+    @ti.func
+    def rotate(q: ti.template(), phi: ti.template()):
+        """q composed on the right with the rotation of rotation vector phi (platform axes), renormalized."""
+        th = ti.sqrt(phi.dot(phi))
+        sfac = ti.cast(0.5, dtype) - th * th / ti.cast(48.0, dtype)
+        if th > 1e-8:
+            sfac = ti.sin(ti.cast(0.5, dtype) * th) / th
+        cw = ti.cos(ti.cast(0.5, dtype) * th)
+        p = sfac * phi
+        out = ti.Vector(
+            [
+                q[0] * cw - (q[1] * p[0] + q[2] * p[1] + q[3] * p[2]),
+                q[0] * p[0] + cw * q[1] + (q[2] * p[2] - q[3] * p[1]),
+                q[0] * p[1] + cw * q[2] + (q[3] * p[0] - q[1] * p[2]),
+                q[0] * p[2] + cw * q[3] + (q[1] * p[1] - q[2] * p[0]),
+            ],
+            dt=dtype,
+        )
+        return out / ti.sqrt(out.dot(out))
+
+    @ti.func
+    def evaluate(anchors: ti.template(), rest: ti.template(), d: ti.template(), d_rate: ti.template(), x, q, v, om):
+        """Generalized force Q (6), rope structure columns W (n x 6), and per-rope Jacobian terms.
+
+        Returns Q, W, f (n tensions), c_eff (n, damping of taut ropes), k_eff (n, stiffness of taut
+        ropes) and e_rate (n, total elongation rate incl. the winch speed).
+        """
+        R = rotation(q)
+        Rt = R.transpose()
+        Q = vec6(0.0)
+        W = matn6(0.0)
+        f = vecn(0.0)
+        c_eff = vecn(0.0)
+        k_eff = vecn(0.0)
+        e_rate = vecn(0.0)
+        for i in ti.static(range(n)):
+            b = ti.cast(vec3(B[i]), dtype)
+            seg = vec3(anchors[i, 0], anchors[i, 1], anchors[i, 2]) - (x + R @ b)
+            length = ti.sqrt(seg.dot(seg))
+            u = seg / length
+            tq = b.cross(Rt @ u)
+            length_rate = -(u.dot(v) + tq.dot(om))
+            elong = length - rest[i] + d[i]
+            e_rate[i] = length_rate + d_rate[i]
+            rate = length_rate
+            if ti.static(total_rate):
+                rate = e_rate[i]
+            ci = ti.cast(c, dtype)
+            if ti.static(smooth):
+                ci = ti.cast(c, dtype) * ti.min(ti.max(elong * ti.cast(inv_es, dtype), ti.cast(0.0, dtype)), ti.cast(1.0, dtype))
+            fi = ti.cast(0.0, dtype)
+            if elong > 0:
+                fi = ti.max(ti.cast(k, dtype) * elong + ci * rate, ti.cast(0.0, dtype))
+            if fi > 0:
+                c_eff[i] = ci
+                k_eff[i] = ti.cast(k, dtype)
+            f[i] = fi
+            for j in ti.static(range(3)):
+                W[i, j] = u[j]
+                W[i, 3 + j] = tq[j]
+                Q[j] += fi * u[j]
+                Q[3 + j] += fi * tq[j]
+        Iom = ti.cast(mat3(inertia), dtype) @ om
+        gyro = om.cross(Iom)
+        for j in ti.static(range(3)):
+            Q[j] += ti.cast(m * g[j], dtype) - ti.cast(cl, dtype) * v[j]
+            Q[3 + j] += -gyro[j] - ti.cast(ca, dtype) * om[j]
+        return Q, W, f, c_eff, k_eff, e_rate
+
+    @ti.func
+    def mass_times(a: ti.template()) -> vec6:
+        out = vec6(0.0)
+        for j in ti.static(range(3)):
+            out[j] = ti.cast(m, dtype) * a[j]
+            for jj in ti.static(range(3)):
+                out[3 + j] += ti.cast(inertia[j][jj], dtype) * a[3 + jj]
+        return out
+
+    @ti.func
+    def factor(W: ti.template(), c_eff: ti.template(), k_eff: ti.template()) -> mat6:
+        """Cholesky factor L of M + sum_i (gh c_i + gh^2 k_i) w_i w_i^T + gh D_p (inactive axes -> identity)."""
+        A = mat6(0.0)
+        for i in ti.static(range(n)):
+            alpha = ti.cast(gh, dtype) * c_eff[i] + ti.cast(gh * gh, dtype) * k_eff[i]
+            for a in ti.static(range(6)):
+                for bb in ti.static(range(a + 1)):
+                    A[a, bb] += alpha * W[i, a] * W[i, bb]
+        for a in ti.static(range(3)):
+            A[a, a] += ti.cast(m + gh * cl, dtype)
+            for bb in ti.static(range(a + 1)):
+                A[3 + a, 3 + bb] += ti.cast(inertia[a][bb] + (gh * ca if a == bb else 0.0), dtype)
+        L = mat6(0.0)
+        for j in ti.static(range(6)):
+            if ti.static(active[j]):
+                s = A[j, j]
+                for kk in ti.static(range(j)):
+                    s -= L[j, kk] * L[j, kk]
+                L[j, j] = ti.sqrt(s)
+                for i in ti.static(range(j + 1, 6)):
+                    if ti.static(active[i]):
+                        t = A[i, j]
+                        for kk in ti.static(range(j)):
+                            t -= L[i, kk] * L[j, kk]
+                        L[i, j] = t / L[j, j]
+            else:
+                L[j, j] = ti.cast(1.0, dtype)
+        return L
+
+    @ti.func
+    def solve(L: ti.template(), rhs: ti.template()) -> vec6:
+        y = vec6(0.0)
+        for i in ti.static(range(6)):
+            if ti.static(active[i]):
+                t = rhs[i]
+                for kk in ti.static(range(i)):
+                    t -= L[i, kk] * y[kk]
+                y[i] = t / L[i, i]
+        out = vec6(0.0)
+        for i in ti.static(range(5, -1, -1)):
+            if ti.static(active[i]):
+                t = y[i]
+                for kk in ti.static(range(i + 1, 6)):
+                    t -= L[kk, i] * out[kk]
+                out[i] = t / L[i, i]
+        return out
+
+    @ti.func
+    def split(a: ti.template()):
+        return vec3(a[0], a[1], a[2]), vec3(a[3], a[4], a[5])
+
+    @ti.kernel
+    def step(
+        state: ti.types.ndarray(dtype=dtype, ndim=2),
+        params: ti.types.ndarray(dtype=dtype, ndim=2),
+        delta: ti.types.ndarray(dtype=dtype, ndim=2),
+    ):
+        for r in range(state.shape[0]):
+            if state[r, ST] != RUNNING:
+                continue
+            x = vec3(state[r, 0], state[r, 1], state[r, 2])
+            q = ti.Vector([state[r, 3], state[r, 4], state[r, 5], state[r, 6]], dt=dtype)
+            v = vec3(state[r, 7], state[r, 8], state[r, 9])
+            om = vec3(state[r, 10], state[r, 11], state[r, 12])
+            anchors = matn3(0.0)
+            rest, d0, dd, d_rate = vecn(0.0), vecn(0.0), vecn(0.0), vecn(0.0)
+            for i in ti.static(range(n)):
+                for j in ti.static(range(3)):
+                    anchors[i, j] = params[r, A0 + 3 * i + j]
+                rest[i] = params[r, R0 + i]
+                d0[i] = state[r, D0 + i]
+                dd[i] = delta[r, i]
+                if ti.static(ramp):
+                    d_rate[i] = dd[i] * ti.cast(inv_ts, dtype)
+            for s in range(S):
+                frac = ti.cast(1.0, dtype)
+                if ti.static(ramp):
+                    frac = ti.cast(s, dtype) * ti.cast(inv_substeps, dtype)
+                d = d0 + dd * frac
+                nu = ti.Vector([v[0], v[1], v[2], om[0], om[1], om[2]], dt=dtype)
+                Q, W, _f, c_eff, k_eff, e_rate = evaluate(anchors, rest, d, d_rate, x, q, v, om)
+                if ti.static(method == "semi_implicit"):
+                    Lm = factor(W, c_eff, k_eff)  # gh = 0: the mass matrix alone
+                    dv, dw = split(solve(Lm, Q))
+                    v += ti.cast(h, dtype) * dv
+                    om += ti.cast(h, dtype) * dw
+                    x += ti.cast(h, dtype) * v
+                    q = rotate(q, ti.cast(h, dtype) * om)
+                else:
+                    Lm = factor(W, c_eff, k_eff)
+                    b1 = solve(Lm, Q + ti.cast(gh, dtype) * (W.transpose() @ (k_eff * e_rate)))
+                    if ti.static(method == "linear_implicit"):
+                        dv, dw = split(b1)
+                        v += ti.cast(h, dtype) * dv
+                        om += ti.cast(h, dtype) * dw
+                        x += ti.cast(h, dtype) * v
+                        q = rotate(q, ti.cast(h, dtype) * om)
+                    else:
+                        a1 = nu + ti.cast(gh, dtype) * b1
+                        a1x, a1w = split(a1)
+                        nu2 = nu + ti.cast(h, dtype) * b1
+                        v2, om2 = split(nu2)
+                        x2 = x + ti.cast(h, dtype) * a1x
+                        q2 = rotate(q, ti.cast(h, dtype) * a1w)
+                        d2 = d0 + dd
+                        if ti.static(ramp):
+                            d2 = d + dd * ti.cast(inv_substeps, dtype)
+                        Q2, _W2, _f2, _c2, _k2, _e2 = evaluate(anchors, rest, d2, d_rate, x2, q2, v2, om2)
+                        r_a = nu2 - ti.cast(2.0, dtype) * a1
+                        kterm = W.transpose() @ (k_eff * (d_rate + W @ r_a))
+                        b2 = solve(Lm, Q2 - ti.cast(2.0, dtype) * mass_times(b1) - ti.cast(gh, dtype) * kterm)
+                        a2 = r_a + ti.cast(gh, dtype) * b2
+                        ax, aw = split(ti.cast(1.5, dtype) * a1 + ti.cast(0.5, dtype) * a2)
+                        bv, bw = split(ti.cast(1.5, dtype) * b1 + ti.cast(0.5, dtype) * b2)
+                        x += ti.cast(h, dtype) * ax
+                        q = rotate(q, ti.cast(h, dtype) * aw)
+                        v += ti.cast(h, dtype) * bv
+                        om += ti.cast(h, dtype) * bw
+            # Tensions at the end of the step, and the blow-up guard.
+            ok = 1
+            for j in ti.static(range(3)):
+                if not (ti.abs(v[j]) <= vmax and ti.abs(om[j]) <= vmax and ti.abs(x[j]) < 1e6):
+                    ok = 0
+            for j in ti.static(range(4)):
+                if not ti.abs(q[j]) <= 1.0:
+                    ok = 0
+            if ok == 0:
+                state[r, ST] = UNSTABLE
+            else:
+                d = d0 + dd
+                _Q, _W, f, _c, _k, _e = evaluate(anchors, rest, d, d_rate, x, q, v, om)
+                for i in ti.static(range(n)):
+                    state[r, F0 + i] = f[i]
+                    state[r, D0 + i] = d[i]
+                for j in ti.static(range(3)):
+                    state[r, j] = x[j]
+                    state[r, 7 + j] = v[j]
+                    state[r, 10 + j] = om[j]
+                for j in ti.static(range(4)):
+                    state[r, 3 + j] = q[j]
+
+    return step
