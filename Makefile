@@ -1,0 +1,34 @@
+# cdpr-ti: `make demo` installs and runs the main job on embedded defaults; `make test` installs and runs the tests.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# torch==2.13.0 resolves to the CPU build on the project machines. Elsewhere, for a CPU-only install,
+# use TORCH_ARGS="--index-url https://download.pytorch.org/whl/cpu" (an unpinned torch pulls a multi-GB CUDA build).
+TORCH_SPEC ?= torch==2.13.0
+TORCH_ARGS ?=
+
+.PHONY: install demo test test-all bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q $(TORCH_ARGS) "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+install: $(VENV)/.installed
+
+demo: install
+	$(VENV)/bin/cdpr-ti simulate
+
+test: install
+	$(PY) -m pytest -q
+
+test-all: install
+	$(PY) -m pytest -q -m "slow or not slow"
+
+bench: install
+	$(PY) benchmarks/sim_throughput.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache
