@@ -7,6 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -26,7 +27,7 @@ SetOpt = Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Overri
 def fail(problems: list[tuple[str, str]], code: int = 2):
     err.print("[bold red]invalid configuration[/]")
     for path, msg in problems:
-        err.print(f"  [yellow]{path}[/]: {msg}")
+        err.print(f"  [yellow]{escape(path)}[/]: {escape(msg)}")
     raise typer.Exit(code)
 
 
@@ -48,7 +49,7 @@ def config_show(preset: PresetOpt = None, config: ConfigOpt = None, set_: SetOpt
 def config_validate(path: Annotated[Path, typer.Argument(help="TOML file to check.")], set_: SetOpt = None):
     """Check a configuration file; every problem is listed with its field path."""
     cfg = resolve(None, path, set_)
-    out.print(f"[green]ok[/]: {path} ({cfg.mechanism.num_cables} ropes, {cfg.mechanism.dof})")
+    out.print(f"[green]ok[/]: {escape(str(path))} ({cfg.mechanism.num_cables} ropes, {cfg.mechanism.dof})")
 
 
 @app.command()

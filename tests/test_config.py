@@ -4,6 +4,7 @@ import math
 import tomllib
 
 import pytest
+from pydantic import ValidationError
 
 from cdpr_ti.config import PRESETS, Config, ConfigError, load_config, make_config, to_toml
 from cdpr_ti.config.loader import parse_override, resolve_tree
@@ -390,6 +391,6 @@ def test_resolve_tree_does_not_mutate_presets():
 
 def test_config_assignment_is_validated():
     cfg = load_config()
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         cfg.simulation.substeps = 0
     assert cfg.simulation.substeps == 2

@@ -250,11 +250,6 @@ def test_same_step_autoreset(same_step):
     assert (reward != 0).all()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: CDPRVectorEnv documents autoreset_mode='same_step'/'next_step' but passes the string to "
-    "AutoresetMode(), whose values are 'SameStep'/'NextStep', so the documented strings raise ValueError",
-)
 @pytest.mark.parametrize("name, mode", [("same_step", AutoresetMode.SAME_STEP), ("next_step", AutoresetMode.NEXT_STEP)])
 def test_autoreset_mode_accepts_documented_strings(name, mode):
     envs = CDPRVectorEnv(2, preset="paper", overrides=SHORT, autoreset_mode=name)  # no step: no kernel compile

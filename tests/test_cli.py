@@ -1,0 +1,214 @@
+"""The ``cdpr-ti`` command line: config show / validate, --set overrides, simulate, error reporting."""
+
+import re
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from cdpr_ti.config import load_config, to_toml
+from cli.main import app
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(app, list(args))
+
+
+def all_output(result) -> str:
+    return result.stdout + result.stderr
+
+
+def assert_clean_error(result, code=2):
+    """A user error: the given exit code, a message, no Python traceback, no escaped exception."""
+    text = all_output(result)
+    assert result.exit_code == code, text
+    assert "Traceback" not in text
+    assert result.exception is None or isinstance(result.exception, SystemExit), repr(result.exception)
+    return " ".join(text.split())  # rich wraps long lines: compare on normalized whitespace
+
+
+# -- config show -----------------------------------------------------------------------------------
+
+
+def test_config_show_planar4_prints_parseable_toml():
+    result = invoke("config", "show", "--preset", "planar4")
+    assert result.exit_code == 0, all_output(result)
+    data = tomllib.loads(result.stdout)
+    assert data["mechanism"]["dof"] == "planar"
+    assert len(data["mechanism"]["anchors"]) == 4
+    assert data["mechanism"]["mass"] == 2.0
+    assert data["environment"]["target"] == [0.5, 0.0, 0.75]
+
+
+def test_config_show_default_is_paper_and_round_trips(tmp_path):
+    result = invoke("config", "show")
+    assert result.exit_code == 0, all_output(result)
+    path = tmp_path / "shown.toml"
+    path.write_text(result.stdout)
+    assert load_config(path=path).model_dump() == load_config(preset="paper").model_dump()
+
+
+def test_config_show_applies_set():
+    result = invoke("config", "show", "--set", "simulation.substeps=7", "-s", "environment.target=[0.5, 0.1, 0.7]")
+    assert result.exit_code == 0, all_output(result)
+    assert re.search(r"^substeps = 7$", result.stdout, re.M)
+    data = tomllib.loads(result.stdout)
+    assert data["simulation"]["substeps"] == 7
+    assert data["environment"]["target"] == [0.5, 0.1, 0.7]
+
+
+def test_config_show_reads_a_file_with_its_preset(tmp_path):
+    path = tmp_path / "robot.toml"
+    path.write_text('preset = "alt8"\n[mechanism]\nmass = 4.5\n')
+    result = invoke("config", "show", "--config", str(path), "--set", "simulation.substeps=3")
+    assert result.exit_code == 0, all_output(result)
+    data = tomllib.loads(result.stdout)
+    assert data["mechanism"]["mass"] == 4.5
+    assert data["mechanism"]["anchors"] == load_config(preset="alt8").mechanism.anchors
+    assert data["simulation"]["substeps"] == 3
+
+
+def test_set_with_unknown_field_exits_2_naming_it():
+    result = invoke("config", "show", "--set", "simulation.substep=7")
+    text = assert_clean_error(result)
+    assert "simulation.substep:" in text
+    assert "unknown key" in text
+    assert "substeps" in text  # the allowed keys are listed
+    assert "[mechanism]" not in result.stdout  # nothing printed as if it had worked
+
+
+def test_set_with_out_of_range_value_exits_2():
+    result = invoke("config", "show", "--set", "simulation.substeps=0")
+    text = assert_clean_error(result)
+    assert "simulation.substeps" in text and "greater than or equal to 1" in text
+
+
+def test_unknown_preset_exits_2():
+    text = assert_clean_error(invoke("config", "show", "--preset", "nosuch"))
+    assert "nosuch" in text and "planar4" in text
+
+
+# -- config validate -------------------------------------------------------------------------------
+
+
+def test_config_validate_good_file(tmp_path):
+    path = tmp_path / "good.toml"
+    path.write_text(to_toml(load_config(preset="alt8")))
+    result = invoke("config", "validate", str(path))
+    assert result.exit_code == 0, all_output(result)
+    text = " ".join(result.stdout.split())
+    assert "ok" in text
+    assert "8 ropes" in text and "spatial" in text
+
+
+def test_config_validate_planar_file_reports_its_shape(tmp_path):
+    path = tmp_path / "p.toml"
+    path.write_text('preset = "planar4"\n')
+    result = invoke("config", "validate", str(path))
+    assert result.exit_code == 0, all_output(result)
+    text = " ".join(result.stdout.split())
+    assert "4 ropes, planar" in text
+
+
+def test_config_validate_bad_file_names_every_field(tmp_path):
+    path = tmp_path / "bad.toml"
+    path.write_text(
+        "[mechanism]\nmas = 6.0\ntension_min = -1.0\n"
+        "[simulation]\nsubsteps = 0\nintegrator = \"rk4\"\n"
+        "[environment.observation]\nhistory = 100\n"
+    )
+    result = invoke("config", "validate", str(path))
+    text = assert_clean_error(result)
+    for field in (
+        "mechanism.mas",
+        "mechanism.tension_min",
+        "simulation.substeps",
+        "simulation.integrator",
+        "environment.observation.history",
+    ):
+        assert field in text, field
+    assert "ok:" not in text
+
+
+def test_config_validate_infeasible_geometry(tmp_path):
+    path = tmp_path / "weak.toml"
+    path.write_text("[mechanism]\ntension_max = 30.0\n")
+    text = assert_clean_error(invoke("config", "validate", str(path)))
+    assert "no rope tensions in [15, 25] N" in text
+
+
+def test_config_validate_missing_file(tmp_path):
+    missing = tmp_path / "missing.toml"
+    text = assert_clean_error(invoke("config", "validate", str(missing)))
+    assert "no such file" in text
+    assert "missing.toml" in text
+
+
+def test_config_show_missing_file(tmp_path):
+    text = assert_clean_error(invoke("config", "show", "--config", str(tmp_path / "nope.toml")))
+    assert "no such file" in text and "nope.toml" in text
+
+
+def test_config_validate_invalid_toml(tmp_path):
+    path = tmp_path / "broken.toml"
+    path.write_text("[simulation\nsubsteps = 2\n")
+    text = assert_clean_error(invoke("config", "validate", str(path)))
+    assert "not valid TOML" in text
+
+
+@pytest.mark.parametrize("name", ["[/]odd.toml", "[red]odd.toml"])
+def test_config_validate_missing_file_with_brackets_in_name(tmp_path, name):
+    missing = tmp_path / name
+    text = assert_clean_error(invoke("config", "validate", str(missing)))
+    assert name in text
+
+
+# -- simulate --------------------------------------------------------------------------------------
+
+
+def _rope_rows(stdout: str) -> dict[int, list[float]]:
+    rows = {}
+    for line in stdout.splitlines():
+        cells = [c.strip() for c in line.strip().strip("│").split("│")]
+        if len(cells) == 5 and cells[0].isdigit():
+            rows[int(cells[0])] = [float(c) for c in cells[1:]]
+    return rows
+
+
+def test_simulate_zero_commands_prints_tension_table():
+    result = invoke("simulate", "-n", "8", "--steps", "5", "--commands", "zero")
+    assert result.exit_code == 0, all_output(result)
+    out = result.stdout
+    assert "Rope tensions (N)" in out
+    assert "Platform pose range" in out
+    flat = " ".join(out.split())
+    assert "8 robots (8 with a feasible pretension" in flat
+    assert "5 steps of 25 ms" in flat
+    rows = _rope_rows(out)
+    assert sorted(rows) == list(range(1, 9))
+    for rope, (pretension, lo, mean, hi) in rows.items():
+        # Pretensions are kept in [F_min + margin, F_max - margin] = [15, 145] N.
+        assert 15.0 - 0.01 <= lo <= mean <= hi <= 145.0 + 0.01, rope
+        # Zero commands from the equilibrium at Pos0: every rope keeps its pretension.
+        assert mean == pytest.approx(pretension, abs=0.015), rope
+    # ... and the platform does not move.
+    assert re.search(r"z \(m\) │ 0\.750 │\s+0\.7500 │ 0\.7500 │", out)
+    assert "100.0%" in flat and "unstable robots: 0" in flat
+
+
+def test_simulate_bogus_commands_is_rejected():
+    text = assert_clean_error(invoke("simulate", "-n", "2", "--steps", "1", "--commands", "bogus"))
+    assert "--commands" in text and "bogus" in text and "zero" in text and "random" in text
+
+
+def test_simulate_bad_set_is_rejected_before_running():
+    text = assert_clean_error(invoke("simulate", "-n", "2", "--steps", "1", "--set", "simulation.integrater=x"))
+    assert "simulation.integrater" in text
+    assert "Rope tensions" not in text
+
+
+def test_simulate_missing_config_file(tmp_path):
+    text = assert_clean_error(invoke("simulate", "-n", "2", "--steps", "1", "--config", str(tmp_path / "gone.toml")))
+    assert "no such file" in text and "gone.toml" in text
