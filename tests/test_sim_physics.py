@@ -205,3 +205,40 @@ def test_torch_views_share_memory_with_the_simulator(paper):
     sim.step(torch.full((4, 8), 1e-3, dtype=torch.float64))
     np.testing.assert_array_equal(tension.numpy(), sim.tension)
     np.testing.assert_allclose(quat_to_matrix(sim.tensors()["quat"].numpy()), sim.rotation)
+
+
+@pytest.mark.parametrize(
+    "overrides, atol",
+    [
+        ({"simulation.length_profile": "hold"}, 1e-9),
+        ({"simulation.rope_law": "smooth", "simulation.smooth_elongation": 2e-3}, 1e-9),
+        ({"simulation.precision": "f32"}, 5e-3),  # f32 kernel against the f64 reference (tensions in N)
+        ({"mechanism.platform_linear_damping": 50.0, "mechanism.platform_angular_damping": 2.0,
+          "mechanism.center_of_mass": [0.01, -0.02, 0.3]}, 1e-9),
+    ],
+)
+def test_kernel_matches_numpy_reference_for_model_options(overrides, atol):
+    cfg = load_config(preset="paper", overrides=overrides)
+    sim = BatchSim(cfg, 16)
+    state, params = sim.state.numpy().astype(np.float64), sim.params.numpy().astype(np.float64)
+    rng = np.random.default_rng(8)
+    for _ in range(30):
+        a = rng.uniform(-3e-4, 3e-4, (16, 8))
+        sim.step(a)
+        reference.step(sim.model, state, params, a)
+    np.testing.assert_allclose(sim.state.numpy().astype(np.float64), state, rtol=0, atol=atol)
+
+
+def test_smooth_rope_law_is_continuous_at_slack():
+    """Under the smooth law the tension goes to 0 as the elongation does, whatever the rate."""
+    from cdpr_ti.sim.model import RobotModel
+
+    cfg = load_config(preset="paper", overrides={"simulation.rope_law": "smooth", "simulation.damping_rate": "elongation"})
+    model = RobotModel.from_config(cfg)
+    x, rot = model.com0[None], np.eye(3)[None]
+    anchors = np.asarray(cfg.mechanism.anchors)[None]
+    length = np.linalg.norm(anchors - (model.com0 + model.attachments_com), axis=-1)
+    for e in (1e-6, 1e-8, 0.0, -1e-8):
+        f, *_ = reference.rope_forces(model, x, rot, np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 8)),
+                                      np.full((1, 8), 0.1), anchors, length - e)
+        assert (f <= cfg.mechanism.rope_stiffness * max(e, 0) + cfg.mechanism.rope_damping * 0.1 * max(e, 0) / 1e-4 + 1e-12).all()

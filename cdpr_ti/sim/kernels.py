@@ -60,7 +60,7 @@ def build_step_kernel(model: RobotModel, dtype):
     def rotate(q: ti.template(), phi: ti.template()):
         """q composed on the right with the rotation of rotation vector phi (platform axes), renormalized."""
         th = ti.sqrt(phi.dot(phi))
-        sfac = ti.cast(0.5, dtype) - th * th / ti.cast(48.0, dtype)
+        sfac = ti.cast(0.5, dtype) - th * th * ti.cast(1.0 / 48.0, dtype)
         if th > 1e-8:
             sfac = ti.sin(ti.cast(0.5, dtype) * th) / th
         cw = ti.cos(ti.cast(0.5, dtype) * th)
@@ -74,7 +74,7 @@ def build_step_kernel(model: RobotModel, dtype):
             ],
             dt=dtype,
         )
-        return out / ti.sqrt(out.dot(out))
+        return out * (ti.cast(1.0, dtype) / ti.sqrt(out.dot(out)))
 
     @ti.func
     def evaluate(anchors: ti.template(), rest: ti.template(), d: ti.template(), d_rate: ti.template(), x, q, v, om):
@@ -95,7 +95,7 @@ def build_step_kernel(model: RobotModel, dtype):
             b = ti.cast(vec3(B[i]), dtype)
             seg = vec3(anchors[i, 0], anchors[i, 1], anchors[i, 2]) - (x + R @ b)
             length = ti.sqrt(seg.dot(seg))
-            u = seg / length
+            u = seg * (ti.cast(1.0, dtype) / length)
             tq = b.cross(Rt @ u)
             length_rate = -(u.dot(v) + tq.dot(om))
             elong = length - rest[i] + d[i]
@@ -136,7 +136,10 @@ def build_step_kernel(model: RobotModel, dtype):
 
     @ti.func
     def factor(W: ti.template(), c_eff: ti.template(), k_eff: ti.template()) -> mat6:
-        """Cholesky factor L of M + sum_i (gh c_i + gh^2 k_i) w_i w_i^T + gh D_p (inactive axes -> identity)."""
+        """Cholesky factor L of M + sum_i (gh c_i + gh^2 k_i) w_i w_i^T + gh D_p (inactive axes -> identity).
+
+        The diagonal of the returned matrix holds 1 / L_jj, so that solves multiply instead of divide.
+        """
         A = mat6(0.0)
         for i in ti.static(range(n)):
             alpha = ti.cast(gh, dtype) * c_eff[i] + ti.cast(gh * gh, dtype) * k_eff[i]
@@ -153,13 +156,13 @@ def build_step_kernel(model: RobotModel, dtype):
                 s = A[j, j]
                 for kk in ti.static(range(j)):
                     s -= L[j, kk] * L[j, kk]
-                L[j, j] = ti.sqrt(s)
+                L[j, j] = ti.cast(1.0, dtype) / ti.sqrt(s)
                 for i in ti.static(range(j + 1, 6)):
                     if ti.static(active[i]):
                         t = A[i, j]
                         for kk in ti.static(range(j)):
                             t -= L[i, kk] * L[j, kk]
-                        L[i, j] = t / L[j, j]
+                        L[i, j] = t * L[j, j]
             else:
                 L[j, j] = ti.cast(1.0, dtype)
         return L
@@ -172,14 +175,14 @@ def build_step_kernel(model: RobotModel, dtype):
                 t = rhs[i]
                 for kk in ti.static(range(i)):
                     t -= L[i, kk] * y[kk]
-                y[i] = t / L[i, i]
+                y[i] = t * L[i, i]
         out = vec6(0.0)
         for i in ti.static(range(5, -1, -1)):
             if ti.static(active[i]):
                 t = y[i]
                 for kk in ti.static(range(i + 1, 6)):
                     t -= L[kk, i] * out[kk]
-                out[i] = t / L[i, i]
+                out[i] = t * L[i, i]
         return out
 
     @ti.func
