@@ -112,3 +112,80 @@ def simulate(
 
 def main():  # pragma: no cover
     app()
+
+
+def parse_target(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 3:
+        fail([("--target", f"must be three comma-separated numbers x,y,z in metres, got {text!r}")])
+    return values
+
+
+@app.command()
+def train(
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    target: Annotated[Optional[str], typer.Option(help="Target position x,y,z in m (default: environment.target).")] = None,
+    targets: Annotated[Optional[str], typer.Option(help="'paper': train the paper's four agents, one run each.")] = None,
+    run_dir: Annotated[Optional[Path], typer.Option("--run-dir", "-o", help="Output folder (default: runs/<name>).")] = None,
+    resume: Annotated[Optional[Path], typer.Option(help="Continue the interrupted run in this folder.")] = None,
+):
+    """Train DDPG agents against the batched simulator; writes a run directory per agent."""
+    import time as _time
+
+    from cdpr_ti.apps.train import PAPER_TARGETS
+    from cdpr_ti.apps.train import train as run_training
+
+    if resume is not None:
+        jobs = [(None, resume)]
+    else:
+        cfg = resolve(preset, config, set_)
+        if targets not in (None, "paper"):
+            fail([("--targets", f"only 'paper' is known, got {targets!r}")])
+        goals = [list(t) for t in PAPER_TARGETS] if targets == "paper" else [parse_target(target) if target else cfg.environment.target]
+        base = run_dir or Path("runs") / _time.strftime("%Y%m%d-%H%M%S")
+        jobs = []
+        for goal in goals:
+            try:
+                job_cfg = load_config(preset=preset, path=config, overrides=[*(set_ or []), f"environment.target={goal}"])
+            except ConfigError as e:
+                fail(e.problems)
+            name = "target_" + "_".join(f"{g:+.2f}" for g in goal)
+            jobs.append((job_cfg, base / name if len(goals) > 1 else base))
+    summaries = []
+    for job_cfg, folder in jobs:
+        total = job_cfg.training.total_steps if job_cfg else None
+        with Progress(
+            TextColumn(f"[bold]{folder}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=err,
+        ) as bar:
+            task = bar.add_task("train", total=total, info="")
+
+            def show(p):
+                q = p.quality or {}
+                info = f"ep {p.episodes} | {p.steps_per_second:,.0f} steps/s | return {p.recent_return:.1f}"
+                if q:
+                    info += f" | valid {q['valid_fraction']:.1%} dir {q['directionality']:.2f} prog {q['progress']:.2f} m"
+                bar.update(task, completed=p.steps, total=p.total, info=info)
+
+            try:
+                summary = run_training(job_cfg, folder, resume=job_cfg is None, on_progress=show)
+            except FileNotFoundError as e:
+                fail([("--resume", str(e))])
+        summaries.append((folder, summary))
+    table = Table(title="Drive quality (100 unknown robots, drive constraints, compensator)")
+    for col in ("run", "valid points", "drives < 150", "directionality", "progress (m)", "wall (s)"):
+        table.add_column(col, justify="right")
+    for folder, s in summaries:
+        table.add_row(str(folder), f"{s.get('valid_fraction', float('nan')):.1%}", str(s.get("short_drives", "-")),
+                      f"{s.get('directionality', float('nan')):.2f}", f"{s.get('progress', float('nan')):.3f}", f"{s['wall_s']:.0f}")
+    out.print(table)

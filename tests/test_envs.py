@@ -20,9 +20,11 @@ from cdpr_ti.envs import ENV_ID, CDPREnv, CDPRVectorEnv
 from cdpr_ti.envs.task import paper_reward
 
 N = 8
-SHORT = {"environment.episode_duration": 0.1}  # 0.1 s / 25 ms = 4 control steps
+# The paper's observation (pose + tensions, no history): these tests spell out that layout.
+PLAIN = {"environment.observation.history": 0, "environment.observation.include_actions": False}
+SHORT = {**PLAIN, "environment.episode_duration": 0.1}  # 0.1 s / 25 ms = 4 control steps
 MAX_STEPS = 4
-PAPER = load_config(preset="paper")
+PAPER = load_config(preset="paper", overrides=PLAIN)
 POSE0 = np.array([0.0, 0.0, 0.75, 0.0, 0.0, 0.0])
 TARGET = np.array([0.8, 0.0, 0.75])
 F_MIN, F_MAX = 10.0, 150.0
@@ -60,6 +62,7 @@ def drive():
     """Drive termination on three nominal (symmetric) paper robots with a tight bound on gamma."""
     cfg = load_config(
         overrides={
+            **PLAIN,
             **SHORT,
             "environment.termination": "drive",
             "mechanism.pose_bounds": [0.8, 0.8, 0.8, 1.0, 1.0, 2.0e-3],
@@ -78,6 +81,7 @@ def history():
         N,
         preset="paper",
         overrides={
+            **PLAIN,
             **SHORT,
             "environment.observation.history": 2,
             "environment.observation.include_actions": True,
@@ -98,6 +102,7 @@ def compensated():
         N,
         preset="paper",
         overrides={
+            **PLAIN,
             **SHORT,
             "compensator.mode": "always",
             "compensator.set_point": 100.0,
@@ -113,7 +118,7 @@ def compensated():
 
 
 def test_check_env_passes_on_single_env():
-    env = CDPREnv(preset="paper")
+    env = CDPREnv(preset="paper", overrides=PLAIN)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*infinity.*")
         warnings.filterwarnings("ignore", message=".*render.*")
@@ -191,7 +196,7 @@ def test_shaped_reward_matches_formula(vec):
     d1 = np.linalg.norm(pose[:, :3] - TARGET, axis=1)
     lo, hi = 10.0 + 5.0, 150.0 - 5.0
     band = (np.maximum(lo - tension, 0) + np.maximum(tension - hi, 0)).mean(axis=1) / 10.0
-    expected = (d0 - d1) / BOUND - 0.1 * d1 / d0 - band - (pose[:, 3:] ** 2).sum(axis=1) - 50.0 * terminated
+    expected = 2.0 * (d0 - d1) / BOUND - 0.0 * d1 / d0 - band - (pose[:, 3:] ** 2).sum(axis=1) - 10.0 * terminated
     np.testing.assert_allclose(reward, expected, rtol=1e-9, atol=1e-9)
 
 
@@ -384,7 +389,7 @@ def test_compensator_off_leaves_commands_alone(history):
 
 
 def test_paper_reward_matches_hand_computed_eq6():
-    cfg = load_config(preset="paper", overrides={"reward.kind": "paper"})
+    cfg = load_config(preset="paper", overrides={**PLAIN, "reward.kind": "paper"})
     position = np.array([[0.3, 0.1, 0.7], [0.8, 0.0, 0.75]])
     tension = np.array([[20.0] * 7 + [23.0], [20.0] * 8])
     got = paper_reward(cfg, position, tension)

@@ -148,9 +148,9 @@ class Observation(Section):
     """What the agent sees each step. Pose and tension entries are scaled to [-1, 1] over the valid range."""
 
     history: Annotated[int, Field(ge=0, le=64)] = Field(
-        0, description="Number of past observation frames appended to the current one."
+        1, description="Number of past observation frames appended to the current one (paper: 0)."
     )
-    include_actions: bool = Field(False, description="Append the previous normalized action(s) to each frame.")
+    include_actions: bool = Field(True, description="Append the previous normalized action to each frame (paper: no).")
     include_rope_commands: bool = Field(
         False, description="Append the cumulative rope command d (scaled by pose_bounds[0]) to each frame."
     )
@@ -198,13 +198,13 @@ class ShapedReward(Section):
     The band is [F_min + band_margin, F_max - band_margin].
     """
 
-    progress: float = 1.0
-    distance: float = 0.1
+    progress: float = 2.0
+    distance: float = 0.0
     tension: float = 1.0
     band_margin: NonNegative = Field(5.0, description="N.")
     band_scale: Positive = Field(10.0, description="N.")
     orientation: float = 1.0
-    termination: float = 50.0
+    termination: float = 10.0
 
 
 class Reward(Section):
@@ -224,6 +224,52 @@ class Compensator(Section):
     max_step: Positive = Field(0.003, description="Limit on the compensator's command per control step, m.")
 
 
+class Agent(Section):
+    """DDPG hyper-parameters (paper Table 2 where it gives them)."""
+
+    hidden: list[Annotated[int, Field(ge=1)]] = Field([256, 256], description="Hidden layer widths of actor and critic.")
+    actor_lr: Positive = Field(1.0e-3, description="ActorLearnRate.")
+    critic_lr: Positive = Field(1.0e-3, description="CriticLearnRate.")
+    gamma: Annotated[float, Field(ge=0, le=1)] = Field(0.99, description="Discount factor (paper: 1).")
+    tau: Annotated[float, Field(gt=0, le=1)] = Field(5.0e-3, description="Soft target update, TargetSmoothFactor (paper: 1e-3).")
+    batch_size: Annotated[int, Field(ge=1)] = Field(256, description="MiniBatchSize.")
+    buffer_size: Annotated[int, Field(ge=1)] = Field(1_000_000, description="BufferLength, transitions.")
+    noise: Literal["ou", "gaussian"] = Field("gaussian", description="Exploration noise process, per robot.")
+    noise_std: NonNegative = Field(0.2, description="Noise standard deviation in normalized action units (paper NoiseVariance: 0.3).")
+    noise_decay: Annotated[float, Field(ge=0, lt=1)] = Field(
+        1.0e-6, description="Per environment step: std *= (1 - decay) (NoiseVarianceDecayRate)."
+    )
+    noise_min_std: NonNegative = Field(0.05, description="Floor of the decayed noise std.")
+    ou_theta: NonNegative = Field(0.15, description="OU mean reversion per step.")
+    updates_per_step: Annotated[float, Field(gt=0)] = Field(
+        4.0, description="Gradient steps per vector-env step (all robots at once)."
+    )
+    normalize_observations: bool = True
+    learning_starts: Annotated[int, Field(ge=0)] = Field(5000, description="Transitions collected before learning.")
+
+
+class Training(Section):
+    """How `cdpr-ti train` runs."""
+
+    num_envs: Annotated[int, Field(ge=1)] = Field(64, description="Robots simulated per step.")
+    total_steps: Annotated[int, Field(ge=1)] = Field(200_000, description="Environment transitions (robots x steps).")
+    anchors: Literal["fixed", "per_episode"] = Field(
+        "per_episode",
+        description="'fixed': every robot uses the nominal anchors (the paper's method); 'per_episode': anchors "
+        "redrawn in the d_rnd cube at each episode (domain randomization).",
+    )
+    termination: Literal["train", "drive"] = Field(
+        "drive", description="Termination while training: 'drive' (all constraints) or the paper's 'train' (F_max only)."
+    )
+    compensator: bool = Field(True, description="Run the tension compensator in the training loop too (paper: only when driving).")
+    eval_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between drive-quality evaluations.")
+    checkpoint_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between checkpoints.")
+    eval_robots: Annotated[int, Field(ge=1)] = Field(100, description="Robots in each drive-quality evaluation.")
+    eval_seed: int = Field(12345, description="Seed of the evaluation robots (differs from training).")
+    seed: int = Field(0, description="Seed of networks, noise and training robots.")
+    device: Literal["cpu", "cuda", "auto"] = Field("auto", description="Torch device; 'auto' follows simulation.arch.")
+
+
 class Config(Section):
     """Root of the configuration tree."""
 
@@ -233,6 +279,8 @@ class Config(Section):
     environment: Environment = Field(default_factory=Environment)
     reward: Reward = Field(default_factory=Reward)
     compensator: Compensator = Field(default_factory=Compensator)
+    agent: Agent = Field(default_factory=Agent)
+    training: Training = Field(default_factory=Training)
 
     @model_validator(mode="after")
     def _nominal_geometry_is_drivable(self) -> "Config":

@@ -1,0 +1,215 @@
+"""DDPG in plain torch, in the manner of a CleanRL single-file agent (read it top to bottom).
+
+Pieces: an observation normalizer shared by all networks, actor and critic MLPs with target copies
+updated softly (tau), a replay buffer preallocated as tensors, per-robot exploration noise
+(Ornstein-Uhlenbeck or Gaussian) whose std decays as std *= (1 - decay) per step, and the update:
+
+    y = r + gamma * (1 - terminated) * Q'(s', mu'(s'))      # bootstrap on truncation, never on termination
+    critic: minimize (Q(s, a) - y)^2;  actor: maximize Q(s, mu(s));  targets: theta' <- tau theta + (1 - tau) theta'
+
+Shapes: observations (B, obs_dim) float32, actions (B, act_dim) in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from torch import nn
+
+
+class RunningNorm(nn.Module):
+    """Running mean / variance of observations (parallel Welford); normalize(x) = clip((x - mean) / std, +-10)."""
+
+    def __init__(self, dim: int, eps: float = 1e-8):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.tensor(0.0))
+        self.eps = eps
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.to(self.mean)
+        batch_mean, batch_var, n = x.mean(0), x.var(0, unbiased=False), x.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.mean += delta * n / total
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean) / torch.sqrt(self.var + self.eps)).clamp(-10.0, 10.0)
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """mu(s): normalized observation -> action in [-1, 1]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]):
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden, act_dim])
+
+    def forward(self, obs_n: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs_n))
+
+
+class Critic(nn.Module):
+    """Q(s, a): normalized observation and action -> value (B,)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]):
+        super().__init__()
+        self.net = mlp([obs_dim + act_dim, *hidden, 1])
+
+    def forward(self, obs_n: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs_n, action], dim=-1)).squeeze(-1)
+
+
+class Policy(nn.Module):
+    """What a controller needs: raw observation (B, obs_dim) -> action (B, act_dim). Scriptable."""
+
+    def __init__(self, norm: RunningNorm, actor: Actor):
+        super().__init__()
+        self.norm, self.actor = norm, actor
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.norm(obs))
+
+
+class ReplayBuffer:
+    """Ring buffer of transitions preallocated as tensors on ``device``; capacity in transitions."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
+        self.capacity, self.device = capacity, device
+        self.obs = torch.zeros((capacity, obs_dim), dtype=torch.float32, device=device)
+        self.next_obs = torch.zeros((capacity, obs_dim), dtype=torch.float32, device=device)
+        self.action = torch.zeros((capacity, act_dim), dtype=torch.float32, device=device)
+        self.reward = torch.zeros(capacity, dtype=torch.float32, device=device)
+        self.terminated = torch.zeros(capacity, dtype=torch.float32, device=device)
+        self.pos, self.size = 0, 0
+
+    def add(self, obs, action, reward, next_obs, terminated) -> None:
+        """Append a batch of B transitions (B <= capacity), wrapping around."""
+        b = obs.shape[0]
+        idx = (torch.arange(b, device=self.device) + self.pos) % self.capacity
+        self.obs[idx] = obs.to(self.device, torch.float32)
+        self.action[idx] = action.to(self.device, torch.float32)
+        self.reward[idx] = reward.to(self.device, torch.float32)
+        self.next_obs[idx] = next_obs.to(self.device, torch.float32)
+        self.terminated[idx] = terminated.to(self.device, torch.float32)
+        self.pos = (self.pos + b) % self.capacity
+        self.size = min(self.size + b, self.capacity)
+
+    def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device="cpu").to(self.device)
+        return self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.terminated[idx]
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {
+            "pos": self.pos, "size": n, "obs": self.obs[:n].cpu(), "next_obs": self.next_obs[:n].cpu(),
+            "action": self.action[:n].cpu(), "reward": self.reward[:n].cpu(), "terminated": self.terminated[:n].cpu(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        n = state["size"]
+        for key in ("obs", "next_obs", "action", "reward", "terminated"):
+            getattr(self, key)[:n] = state[key].to(self.device)
+        self.pos, self.size = state["pos"], n
+
+
+class ExplorationNoise:
+    """Per-robot noise (N, act_dim): Gaussian, or Ornstein-Uhlenbeck x += -theta x + std * eps (mean 0).
+
+    The std decays as std *= (1 - decay) per step, down to ``min_std``.
+    """
+
+    def __init__(self, kind: str, num_envs: int, act_dim: int, std: float, decay: float, min_std: float,
+                 theta: float, generator: torch.Generator):
+        self.kind, self.std, self.decay, self.min_std, self.theta = kind, std, decay, min_std, theta
+        self.gen = generator
+        self.state = torch.zeros((num_envs, act_dim))
+
+    def sample(self) -> torch.Tensor:
+        eps = torch.randn(self.state.shape, generator=self.gen)
+        if self.kind == "ou":
+            self.state += -self.theta * self.state + self.std * eps
+            out = self.state.clone()
+        else:
+            out = self.std * eps
+        self.std = max(self.min_std, self.std * (1.0 - self.decay))
+        return out
+
+    def reset(self, mask: torch.Tensor) -> None:
+        self.state[mask] = 0.0
+
+
+def td_target(reward, next_q, terminated, gamma: float) -> torch.Tensor:
+    """r + gamma (1 - terminated) Q'(s', mu'(s')): truncated transitions carry their real next observation and
+    are bootstrapped; terminated ones are not."""
+    return reward + gamma * (1.0 - terminated) * next_q
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta' <- tau theta + (1 - tau) theta'."""
+    for t, s in zip(target.parameters(), source.parameters()):
+        t.lerp_(s, tau)
+
+
+class DDPG:
+    """Actor, critic, their targets and optimizers, sharing one observation normalizer."""
+
+    def __init__(self, obs_dim: int, act_dim: int, agent_cfg, device: torch.device):
+        self.cfg, self.device = agent_cfg, device
+        self.norm = RunningNorm(obs_dim).to(device)
+        self.actor = Actor(obs_dim, act_dim, agent_cfg.hidden).to(device)
+        self.critic = Critic(obs_dim, act_dim, agent_cfg.hidden).to(device)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=agent_cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=agent_cfg.critic_lr)
+
+    def policy(self) -> Policy:
+        return Policy(self.norm, self.actor)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.norm(obs.to(self.device, torch.float32)))
+
+    def update(self, obs, action, reward, next_obs, terminated) -> dict[str, float]:
+        obs_n, next_n = self.norm(obs), self.norm(next_obs)
+        with torch.no_grad():
+            next_q = self.critic_target(next_n, self.actor_target(next_n))
+            y = td_target(reward, next_q, terminated, self.cfg.gamma)
+        critic_loss = ((self.critic(obs_n, action) - y) ** 2).mean()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        actor_loss = -self.critic(obs_n, self.actor(obs_n)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        soft_update(self.actor_target, self.actor, self.cfg.tau)
+        soft_update(self.critic_target, self.critic, self.cfg.tau)
+        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item()}
+
+    def state_dict(self) -> dict:
+        return {
+            "norm": self.norm.state_dict(), "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("norm", "actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+            getattr(self, key).load_state_dict(state[key])

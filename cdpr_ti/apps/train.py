@@ -1,0 +1,155 @@
+"""``cdpr-ti train``: DDPG against the native vector environment, with checkpoints, resume and metrics.
+
+Run directory: config.toml (resolved), policy.pt (actor + normalizer, for ``Agent.load``),
+critic.pt, checkpoint.pt (everything needed to resume), metrics.jsonl (one row per evaluation),
+summary.json (final drive quality). Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, ReplayBuffer
+from cdpr_ti.agent.policy import CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
+from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
+from cdpr_ti.config import Config, load_config, make_config, to_toml
+from cdpr_ti.envs.vector import CDPRVectorEnv
+
+PAPER_TARGETS = [(0.8, 0.0, 0.75), (0.0, 0.8, 0.75), (0.4, -0.4, 0.75), (-0.4, -0.4, 0.75)]
+
+
+@dataclass
+class Progress:
+    """What the progress bar shows."""
+
+    steps: int
+    total: int
+    episodes: int
+    steps_per_second: float
+    recent_return: float
+    quality: dict | None
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def training_config(cfg: Config) -> Config:
+    """The environment settings while training: ``training.termination``, compensator per ``training.compensator``,
+    fixed nominal anchors or per-episode redraws as ``training.anchors`` says."""
+    tr = cfg.training
+    return make_config(cfg, overrides={
+        "environment.termination": tr.termination,
+        "compensator.mode": "always" if tr.compensator else "off",
+        "randomization.redraw": "reset" if tr.anchors == "per_episode" else "never",
+        "randomization.seed": tr.seed,
+    })
+
+
+def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
+    """Drive quality of ``act`` on ``robots`` unknown robots (seeded set) with drive constraints and compensator."""
+    dcfg = drive_config(cfg)
+    return quality(drive(dcfg, act, evaluation_anchors(dcfg, robots, seed)), dcfg.environment.target)
+
+
+def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: Callable[[Progress], None] | None = None) -> dict:
+    """Train one agent toward ``cfg.environment.target``; returns the final drive-quality summary.
+
+    With ``resume``, the configuration is read from ``run_dir`` (``cfg`` may be None).
+    """
+    run_dir = Path(run_dir)
+    if resume:
+        if not (run_dir / "checkpoint.pt").is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint.pt in {run_dir}")
+        cfg = load_config(path=run_dir / CONFIG_FILE)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(run_dir / CONFIG_FILE, to_toml(cfg))
+    tr, ag = cfg.training, cfg.agent
+    device = torch.device("cuda" if tr.device == "cuda" or (tr.device == "auto" and cfg.simulation.arch == "cuda") else "cpu")
+    torch.manual_seed(tr.seed)
+    gen = torch.Generator().manual_seed(tr.seed)
+    tcfg = training_config(cfg)
+    nominal = np.repeat(np.asarray(cfg.mechanism.anchors)[None], tr.num_envs, 0)
+    env = CDPRVectorEnv(tr.num_envs, config=tcfg, autoreset_mode="same_step",
+                        anchors=nominal if tr.anchors == "fixed" else None)
+    obs_dim, act_dim = env.single_observation_space.shape[0], env.single_action_space.shape[0]
+    agent = DDPG(obs_dim, act_dim, ag, device)
+    buffer = ReplayBuffer(min(ag.buffer_size, tr.total_steps), obs_dim, act_dim, device)
+    noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
+    steps, episodes, update_credit = 0, 0, 0.0
+    returns: list[float] = []
+    if resume:
+        ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
+        agent.load_state_dict(ckpt["agent"])
+        buffer.load_state_dict(ckpt["buffer"])
+        steps, episodes, noise.std = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"]
+        gen.set_state(ckpt["generator"])
+    obs_np, _ = env.reset(seed=tr.seed + steps)
+    obs = torch.as_tensor(obs_np)
+    episode_return = np.zeros(tr.num_envs)
+    next_eval = (steps // tr.eval_every + 1) * tr.eval_every
+    next_ckpt = (steps // tr.checkpoint_every + 1) * tr.checkpoint_every
+    latest_quality = None
+    metrics = (run_dir / "metrics.jsonl").open("a")
+    start, start_steps = time.perf_counter(), steps
+
+    def save_checkpoint():
+        Agent.save_policy(agent.policy(), obs_dim, act_dim, ag.hidden, run_dir / POLICY_FILE)
+        atomic_torch_save(agent.critic.state_dict(), run_dir / "critic.pt")
+        atomic_torch_save({"agent": agent.state_dict(), "buffer": buffer.state_dict(), "steps": steps,
+                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state()},
+                          run_dir / "checkpoint.pt")
+
+    while steps < tr.total_steps:
+        if buffer.size < ag.learning_starts:
+            action = torch.rand((tr.num_envs, act_dim), generator=gen) * 2 - 1
+        else:
+            action = (agent.act(obs).cpu() + noise.sample()).clamp(-1.0, 1.0)
+        next_np, reward, terminated, truncated, info = env.step(action.numpy())
+        done = terminated | truncated
+        real_next = np.where(done[:, None], info["final_obs"], next_np)
+        buffer.add(obs, action, torch.as_tensor(reward), torch.as_tensor(real_next), torch.as_tensor(terminated))
+        if ag.normalize_observations:
+            agent.norm.update(obs)
+        episode_return += reward
+        for i in np.flatnonzero(done):
+            returns.append(float(episode_return[i]))
+        episodes += int(done.sum())
+        episode_return[done] = 0.0
+        noise.reset(torch.as_tensor(done))
+        obs = torch.as_tensor(next_np)
+        steps += tr.num_envs
+        if buffer.size >= ag.learning_starts:
+            update_credit += ag.updates_per_step
+            while update_credit >= 1.0:
+                agent.update(*buffer.sample(ag.batch_size, gen))
+                update_credit -= 1.0
+        if steps >= next_eval or steps >= tr.total_steps:
+            policy = agent.policy()
+            latest_quality = evaluate_policy(cfg, lambda o: policy(torch.as_tensor(o)).detach().numpy(),
+                                             tr.eval_robots, tr.eval_seed)
+            row = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start,
+                   "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality}
+            metrics.write(json.dumps(row) + "\n")
+            metrics.flush()
+            next_eval += tr.eval_every
+        if steps >= next_ckpt or steps >= tr.total_steps:
+            save_checkpoint()
+            next_ckpt += tr.checkpoint_every
+        if on_progress:
+            rate = (steps - start_steps) / max(time.perf_counter() - start, 1e-9)
+            on_progress(Progress(steps, tr.total_steps, episodes, rate,
+                                 float(np.mean(returns[-100:])) if returns else float("nan"), latest_quality))
+    metrics.close()
+    summary = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start, **(latest_quality or {})}
+    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    return summary

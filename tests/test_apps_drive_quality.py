@@ -1,0 +1,37 @@
+"""Drive-quality metrics on hand-made drives with known answers."""
+
+import numpy as np
+import pytest
+
+from cdpr_ti.apps.drive_quality import Drives, quality
+
+
+def straight(direction, speed, valid, steps=200):
+    pos = np.zeros((steps + 1, 3))
+    pos[:, 2] = 0.75
+    pos[1 : valid + 1] += np.outer(np.arange(1, valid + 1), np.asarray(direction) * speed)
+    pos[valid + 1 :] = pos[valid]
+    return pos
+
+
+def test_a_drive_that_violates_at_step_120_counts_120_points():
+    drives = Drives(np.stack([straight([1, 0, 0], 0.004, 120), straight([1, 0, 0], 0.004, 200)]), np.array([120, 200]), 200)
+    q = quality(drives, (0.8, 0.0, 0.75))
+    assert q["valid_fraction"] == pytest.approx(320 / 400)
+    assert q["short_drives"] == 1
+    assert q["directionality"] == pytest.approx(1.0)
+    assert q["progress"] == pytest.approx((0.48 + 0.8) / 2)
+
+
+def test_directionality_and_progress_of_sideways_and_backward_drives():
+    drives = Drives(np.stack([straight([0, 1, 0], 0.002, 200), straight([-1, 0, 0], 0.002, 200)]), np.array([200, 200]), 200)
+    q = quality(drives, (0.8, 0.0, 0.75))
+    assert q["directionality"] == pytest.approx((0.0 - 1.0) / 2)
+    assert q["progress"] == pytest.approx((0.0 - 0.4) / 2)
+    assert q["valid_fraction"] == 1.0 and q["short_drives"] == 0
+
+
+def test_a_drive_that_does_not_move_scores_zero_direction():
+    drives = Drives(np.stack([straight([1, 0, 0], 0.0, 200)]), np.array([200]), 200)
+    q = quality(drives, (0.4, -0.4, 0.75))
+    assert q["directionality"] == 0.0 and q["progress"] == 0.0
