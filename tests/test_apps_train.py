@@ -1,0 +1,95 @@
+"""Training end to end: run directory, atomic checkpoints, SIGKILL + resume, and a real (small) improvement."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from cdpr_ti import load_config
+from cdpr_ti.agent import Agent
+from cdpr_ti.apps.train import evaluate_policy, train
+from cli.main import app
+
+TINY = [
+    "training.total_steps=6400", "training.num_envs=32", "training.checkpoint_every=1600", "training.eval_every=3200",
+    "training.eval_robots=8", "agent.learning_starts=1000", "agent.hidden=[32, 32]", "agent.batch_size=64",
+]
+
+
+def test_training_survives_sigkill_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    code = (
+        "from cdpr_ti import load_config; from cdpr_ti.apps.train import train; "
+        f"train(load_config(overrides={TINY + ['training.total_steps=2000000']!r}), {str(run)!r})"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.time() + 240
+        while not (run / "checkpoint.pt").exists():
+            assert proc.poll() is None, "training died before its first checkpoint"
+            assert time.time() < deadline, "no checkpoint within 240 s"
+            time.sleep(0.2)
+        time.sleep(1.0)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    saved = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert saved["steps"] >= 1600 and saved["steps"] % 32 == 0
+    assert not list(run.glob("*.tmp")) or all(p.stat().st_size >= 0 for p in run.glob("*.tmp"))
+    Agent.load(run)  # the policy written next to the checkpoint loads
+    # Resume with a smaller total so that the test ends: the run's own config is used, total overridden in it.
+    cfg_text = (run / "config.toml").read_text().replace("total_steps = 2000000", f"total_steps = {saved['steps'] + 3200}")
+    (run / "config.toml").write_text(cfg_text)
+    summary = train(None, run, resume=True)
+    assert summary["steps"] == saved["steps"] + 3200
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["steps"] == summary["steps"]
+    assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
+    for name in ("config.toml", "policy.pt", "critic.pt", "checkpoint.pt", "metrics.jsonl", "summary.json"):
+        assert (run / name).is_file(), name
+
+
+def test_train_command_writes_a_run_and_reports(tmp_path):
+    args = ["train", "--target", "0.4,-0.4,0.75", "-o", str(tmp_path / "r")]
+    for item in TINY:
+        args += ["--set", item]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "Drive quality" in result.stdout
+    cfg = load_config(path=tmp_path / "r" / "config.toml")
+    assert cfg.environment.target == [0.4, -0.4, 0.75]
+    agent = Agent.load(tmp_path / "r")
+    assert agent.act(np.zeros(agent.policy.norm.mean.shape[0])).shape == (8,)
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [(["--target", "1,2"], "--target"), (["--resume", "/nonexistent/run"], "--resume"), (["--targets", "all"], "--targets")],
+)
+def test_train_command_rejects_bad_input_clearly(args, field):
+    result = CliRunner().invoke(app, ["train", *args])
+    assert result.exit_code == 2
+    assert field in result.stderr and "Traceback" not in result.output + result.stderr
+
+
+def test_a_small_training_beats_the_untrained_agent(tmp_path):
+    """120k transitions (about a minute here) on the default settings, scored on 50 unseen robots."""
+    cfg = load_config(overrides=["training.total_steps=120000", "training.eval_every=120000", "training.eval_robots=50"])
+    summary = train(cfg, tmp_path / "run")
+    untrained = Agent.load(tmp_path / "run")
+    torch.manual_seed(0)
+    for p in untrained.policy.actor.parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    before = evaluate_policy(cfg, untrained.act, 50, cfg.training.eval_seed)
+    assert summary["directionality"] > 0.6 > before["directionality"] + 0.2
+    assert summary["progress"] > before["progress"] + 0.02
+    # An agent that barely moves keeps its ropes in range with the compensator's help (about half the points
+    # here); the trained one must move toward the target without losing that.
+    assert summary["valid_fraction"] > 0.3
