@@ -110,10 +110,6 @@ def simulate(
     )
 
 
-def main():  # pragma: no cover
-    app()
-
-
 def parse_target(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Literal
 
 import numpy as np
@@ -31,7 +31,6 @@ class RolloutSummary:
     valid_fraction: float  # points with every tension in [F_min, F_max] and the pose inside Pos0 +- Pos_b
     unstable: int
     seconds: float
-    extras: dict = field(default_factory=dict)
 
     @property
     def steps_per_second(self) -> float:
