@@ -184,4 +184,8 @@ def train(
     for folder, s in summaries:
         table.add_row(str(folder), f"{s.get('valid_fraction', float('nan')):.1%}", str(s.get("short_drives", "-")),
                       f"{s.get('directionality', float('nan')):.2f}", f"{s.get('progress', float('nan')):.3f}", f"{s['wall_s']:.0f}")
+        if s.get("best"):
+            b = s["best"]
+            table.add_row(f"  best @ {b['steps']:,}", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
+                          f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
     out.print(table)

@@ -93,3 +93,17 @@ def test_a_small_training_beats_the_untrained_agent(tmp_path):
     # An agent that barely moves keeps its ropes in range with the compensator's help (about half the points
     # here); the trained one must move toward the target without losing that.
     assert summary["valid_fraction"] > 0.3
+
+
+def test_best_policy_is_kept_with_its_score(tmp_path):
+    from cdpr_ti.apps.train import score
+
+    assert score({"valid_fraction": 0.5, "progress": 0.4}) == pytest.approx(0.2)
+    assert score({"valid_fraction": 0.9, "progress": -0.1}) == 0.0
+    cfg = load_config(overrides=TINY)
+    summary = train(cfg, tmp_path / "run")
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    best_row = max(rows, key=score)
+    assert summary["best"]["steps"] == best_row["steps"]
+    assert score(summary["best"]) == pytest.approx(score(best_row))
+    Agent.load(tmp_path / "run", which="best")

@@ -11,6 +11,7 @@ from cdpr_ti.agent.ddpg import Actor, Policy, RunningNorm
 from cdpr_ti.config import Config, load_config
 
 POLICY_FILE = "policy.pt"
+BEST_POLICY_FILE = "best_policy.pt"
 CONFIG_FILE = "config.toml"
 
 
@@ -25,9 +26,10 @@ class Agent:
         self.config = config
 
     @classmethod
-    def load(cls, run_dir: str | Path) -> "Agent":
+    def load(cls, run_dir: str | Path, which: str = "last") -> "Agent":
+        """The latest policy of a run (``which="last"``) or the best-scoring one (``"best"``)."""
         run_dir = Path(run_dir)
-        path = run_dir / POLICY_FILE
+        path = run_dir / (BEST_POLICY_FILE if which == "best" else POLICY_FILE)
         if not path.is_file():
             raise FileNotFoundError(f"no trained policy at {path} (is {run_dir} a cdpr-ti run directory?)")
         cfg = load_config(path=run_dir / CONFIG_FILE)

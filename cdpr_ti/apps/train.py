@@ -1,8 +1,9 @@
 """``cdpr-ti train``: DDPG against the native vector environment, with checkpoints, resume and metrics.
 
-Run directory: config.toml (resolved), policy.pt (actor + normalizer, for ``Agent.load``),
-critic.pt, checkpoint.pt (everything needed to resume), metrics.jsonl (one row per evaluation),
-summary.json (final drive quality). Every file is written atomically.
+Run directory: config.toml (resolved), policy.pt (latest actor + normalizer, for ``Agent.load``),
+best_policy.pt (the policy with the best evaluation score so far), critic.pt, checkpoint.pt
+(everything needed to resume), metrics.jsonl (one row per evaluation), summary.json (final and
+best drive quality). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import torch
 
 from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, ReplayBuffer
-from cdpr_ti.agent.policy import CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
+from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
 from cdpr_ti.config import Config, load_config, make_config, to_toml
 from cdpr_ti.envs.vector import CDPRVectorEnv
@@ -53,6 +54,11 @@ def training_config(cfg: Config) -> Config:
         "randomization.redraw": "reset" if tr.anchors == "per_episode" else "never",
         "randomization.seed": tr.seed,
     })
+
+
+def score(q: dict) -> float:
+    """One number to pick the best policy: valid fraction times progress toward the target (m)."""
+    return q["valid_fraction"] * max(q["progress"], 0.0)
 
 
 def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
@@ -91,14 +97,14 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
         agent.load_state_dict(ckpt["agent"])
         buffer.load_state_dict(ckpt["buffer"])
-        steps, episodes, noise.std = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"]
+        steps, episodes, noise.std, best = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt.get("best")
         gen.set_state(ckpt["generator"])
     obs_np, _ = env.reset(seed=tr.seed + steps)
     obs = torch.as_tensor(obs_np)
     episode_return = np.zeros(tr.num_envs)
     next_eval = (steps // tr.eval_every + 1) * tr.eval_every
     next_ckpt = (steps // tr.checkpoint_every + 1) * tr.checkpoint_every
-    latest_quality = None
+    latest_quality, best = None, None
     metrics = (run_dir / "metrics.jsonl").open("a")
     start, start_steps = time.perf_counter(), steps
 
@@ -106,7 +112,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         Agent.save_policy(agent.policy(), obs_dim, act_dim, ag.hidden, run_dir / POLICY_FILE)
         atomic_torch_save(agent.critic.state_dict(), run_dir / "critic.pt")
         atomic_torch_save({"agent": agent.state_dict(), "buffer": buffer.state_dict(), "steps": steps,
-                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state()},
+                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best},
                           run_dir / "checkpoint.pt")
 
     while steps < tr.total_steps:
@@ -139,6 +145,9 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                                              tr.eval_robots, tr.eval_seed)
             row = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start,
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality}
+            if best is None or score(latest_quality) > score(best):
+                best = {"steps": steps, **latest_quality}
+                Agent.save_policy(policy, obs_dim, act_dim, ag.hidden, run_dir / BEST_POLICY_FILE)
             metrics.write(json.dumps(row) + "\n")
             metrics.flush()
             next_eval += tr.eval_every
@@ -150,6 +159,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             on_progress(Progress(steps, tr.total_steps, episodes, rate,
                                  float(np.mean(returns[-100:])) if returns else float("nan"), latest_quality))
     metrics.close()
-    summary = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start, **(latest_quality or {})}
+    summary = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start, **(latest_quality or {}),
+               "best": best}
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -200,11 +200,11 @@ class ShapedReward(Section):
 
     progress: float = 2.0
     distance: float = 0.0
-    tension: float = 1.0
+    tension: float = 5.0
     band_margin: NonNegative = Field(5.0, description="N.")
     band_scale: Positive = Field(10.0, description="N.")
     orientation: float = 1.0
-    termination: float = 10.0
+    termination: float = 20.0
 
 
 class Reward(Section):
