@@ -14,7 +14,7 @@ import torch
 from cdpr_ti.config import Config
 from cdpr_ti.sim.backend import init_taichi
 from cdpr_ti.sim.geometry import matrix_to_euler, pretension_for, quat_to_matrix
-from cdpr_ti.sim.kernels import build_step_kernel
+from cdpr_ti.sim.kernels import step_kernel
 from cdpr_ti.sim.model import INFEASIBLE, RUNNING, UNSTABLE, RobotModel
 
 
@@ -49,7 +49,7 @@ class BatchSim:
         self.device = torch.device("cuda" if self.arch == "cuda" else "cpu")
         f64 = cfg.simulation.precision == "f64"
         self.dtype = torch.float64 if f64 else torch.float32
-        self._kernel = build_step_kernel(self.model, ti.f64 if f64 else ti.f32)
+        self._kernel = step_kernel(self.model, ti.f64 if f64 else ti.f32)
         self.rng = np.random.default_rng(cfg.randomization.seed)
         self.state = torch.zeros((num_envs, self.layout.state_width), dtype=self.dtype, device=self.device)
         self.params = torch.zeros((num_envs, self.layout.params_width), dtype=self.dtype, device=self.device)

@@ -15,6 +15,22 @@ from cdpr_ti.sim.model import RUNNING, UNSTABLE, RobotModel
 GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # ROS2 (Verwer et al. 1999)
 
 
+_KERNELS: dict[tuple, object] = {}
+
+
+def step_kernel(model: RobotModel, dtype):
+    """The step kernel for this model and dtype, built once per process per distinct set of constants."""
+    key = (
+        dtype, model.num_cables, model.substeps, model.dt, model.control_period, model.integrator, model.length_profile,
+        model.damping_rate, model.rope_law, model.smooth_elongation, model.max_speed, model.mass, model.stiffness,
+        model.damping, model.linear_damping, model.angular_damping, tuple(model.axes), model.gravity.tobytes(),
+        model.inertia.tobytes(), model.attachments_com.tobytes(),
+    )
+    if key not in _KERNELS:
+        _KERNELS[key] = build_step_kernel(model, dtype)
+    return _KERNELS[key]
+
+
 def build_step_kernel(model: RobotModel, dtype):
     """Return ``step(state, params, delta)`` compiled for this model and dtype (ti.f32 / ti.f64)."""
     n, S = model.num_cables, model.substeps
