@@ -42,11 +42,12 @@ def test_training_survives_sigkill_and_resumes(tmp_path):
         proc.wait()
     saved = torch.load(run / "checkpoint.pt", weights_only=False)
     assert saved["steps"] >= 1600 and saved["steps"] % 32 == 0
-    assert not list(run.glob("*.tmp")) or all(p.stat().st_size >= 0 for p in run.glob("*.tmp"))
     Agent.load(run)  # the policy written next to the checkpoint loads
     # Resume with a smaller total so that the test ends: the run's own config is used, total overridden in it.
     cfg_text = (run / "config.toml").read_text().replace("total_steps = 2000000", f"total_steps = {saved['steps'] + 3200}")
     (run / "config.toml").write_text(cfg_text)
+    with (run / "metrics.jsonl").open("a") as log:  # as if killed between an evaluation and its checkpoint
+        log.write(json.dumps({"steps": saved["steps"] + 32, "valid_fraction": 0.0}) + "\n")
     summary = train(None, run, resume=True)
     assert summary["steps"] == saved["steps"] + 3200
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]

@@ -99,6 +99,11 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         buffer.load_state_dict(ckpt["buffer"])
         steps, episodes, noise.std, best = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt.get("best")
         gen.set_state(ckpt["generator"])
+        # Rows logged after the checkpoint belong to work that is redone now.
+        log = run_dir / "metrics.jsonl"
+        if log.is_file():
+            kept = [line for line in log.read_text().splitlines() if line and json.loads(line)["steps"] <= steps]
+            atomic_write_text(log, "".join(line + "\n" for line in kept))
     obs_np, _ = env.reset(seed=tr.seed + steps)
     obs = torch.as_tensor(obs_np)
     episode_return = np.zeros(tr.num_envs)
