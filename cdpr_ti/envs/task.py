@@ -123,9 +123,8 @@ class DriveTask:
         """
         action = np.clip(np.asarray(action, dtype=float).reshape(self.num_envs, self.n), -1.0, 1.0)
         delta = action * self.cfg.environment.action_bound
-        before = self.sim.tension
         if self.compensate:
-            delta = delta + compensator_command(self.cfg, before)
+            delta = delta + compensator_command(self.cfg, self.sim.tension)
         if frozen is not None:
             delta[frozen] = 0.0
         self.sim.step(delta)
