@@ -11,7 +11,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cdpr_ti.config import PRESETS, Config, ConfigError, load_config, to_toml
+from cdpr_ti.config import PRESETS, Config, ConfigError, load_config, make_config, to_toml
 
 app = typer.Typer(help="Drive cable-driven parallel robots of unknown geometry. Every command reads the same configuration (--preset, --config FILE, --set a.b=v).", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 config_app = typer.Typer(help="Show or check configurations.", no_args_is_help=True)
@@ -189,3 +189,134 @@ def train(
             table.add_row(f"  best @ {b['steps']:,}", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
                           f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
     out.print(table)
+
+
+def _range(lo: float, hi: float) -> str:
+    return f"{lo:+.2f}..{hi:+.2f}"
+
+
+@app.command()
+def evaluate(
+    runs: Annotated[Optional[list[Path]], typer.Argument(help="Run directories of trained agents (none: baselines only).")] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    robots: Annotated[Optional[int], typer.Option(help="Robots with unknown anchors (evaluation.robots, default 100).")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Seed of the robots (evaluation.seed).")] = None,
+    which: Annotated[Optional[str], typer.Option("--which", help="'best' or 'last' policy of each run (evaluation.policy).")] = None,
+    no_compensator: Annotated[bool, typer.Option("--no-compensator", help="Drive without the tension compensator.")] = False,
+    rotate: Annotated[Optional[float], typer.Option(help="Also drive robots rotated by DEG about z, through the rotated frame.")] = None,
+    no_baselines: Annotated[bool, typer.Option("--no-baselines", help="Skip the model-based baselines.")] = False,
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the metrics as JSON here.")] = None,
+    rrd: Annotated[Optional[Path], typer.Option(help="Rerun recording (default: recordings/evaluate-<time>.rrd).")] = None,
+    no_rrd: Annotated[bool, typer.Option("--no-rrd", help="Do not write a Rerun recording.")] = False,
+    trajectories: Annotated[Optional[Path], typer.Option(help="Raw drives, .npz (default: beside the recording).")] = None,
+    png: Annotated[Optional[Path], typer.Option(help="Write a PNG summary here.")] = None,
+):
+    """Drive unknown robots with trained agents and model-based baselines; tables, JSON, .rrd, .npz, PNG."""
+    import time as _time
+
+    from cdpr_ti.agent import Agent
+    from cdpr_ti.agent.policy import CONFIG_FILE
+    from cdpr_ti.apps.evaluate import agent_config, evaluate as run_evaluation, save_json, save_trajectories
+
+    overrides: dict = {}
+    for key, value in (("robots", robots), ("seed", seed), ("policy", which), ("rotate_deg", rotate)):
+        if value is not None:
+            overrides[f"evaluation.{key}"] = value
+    if no_compensator:
+        overrides["evaluation.compensator"] = False
+    if no_baselines:
+        overrides["evaluation.baselines"] = False
+    runs = runs or []
+    for run in runs:
+        if not (run / CONFIG_FILE).is_file():
+            fail([("RUN_DIR", f"{run} is not a cdpr-ti run directory (no {CONFIG_FILE}); train one with 'cdpr-ti train'")])
+    try:
+        if preset or config or not runs:
+            base = load_config(preset=preset, path=config, overrides=set_ or [])
+        else:
+            base = load_config(path=runs[0] / CONFIG_FILE, overrides=set_ or [])
+        cfg = make_config(base, overrides=overrides)
+    except ConfigError as e:
+        fail(e.problems)
+    labels = [run.name for run in runs]
+    if len(set(labels)) < len(labels):
+        labels = [str(run) for run in runs]
+    agents = []
+    for label, run in zip(labels, runs):
+        try:
+            agents.append((label, Agent.load(run, which=cfg.evaluation.policy)))
+        except FileNotFoundError as e:
+            fail([("RUN_DIR", str(e))])
+    try:
+        for _, agent in agents:
+            agent_config(cfg, agent)
+    except ValueError as e:
+        fail([("RUN_DIR", str(e))])
+    with Progress(TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TextColumn("drivers {task.fields[info]}"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True) as bar:
+        task = bar.add_task("evaluate", total=None, info="")
+        try:
+            result = run_evaluation(cfg, agents, on_progress=lambda k, n, what: bar.update(task, completed=k, total=n, info=escape(what)))
+        except ValueError as e:
+            fail([("evaluation", str(e))])
+    _print_evaluation(result)
+    stamp = _time.strftime("%Y%m%d-%H%M%S")
+    written = []
+    if json_path:
+        written.append(save_json(result, json_path))
+    if not no_rrd:
+        from cdpr_ti.adapters.rerun_recording import write_recording
+
+        rrd = rrd or Path("recordings") / f"evaluate-{stamp}.rrd"
+        written.append(write_recording(result, rrd))
+    target = trajectories or (rrd.with_suffix(".npz") if not no_rrd else Path("recordings") / f"evaluate-{stamp}.npz")
+    written.append(save_trajectories(result, target))
+    if png:
+        from cdpr_ti.adapters.png_summary import write_png
+
+        written.append(write_png(result, png))
+    for path in written:
+        out.print(f"wrote {escape(str(path))}")
+    if not no_rrd:
+        out.print(f"open the recording with: rerun {escape(str(rrd))}")
+
+
+def _print_evaluation(result) -> None:
+    """Three narrow tables: drive quality per driver, tensions and orientation per driver, coverage per group."""
+    cfg = result.config
+    mech, ev = cfg.mechanism, cfg.evaluation
+    groups = list(result.groups.items())
+
+    def table(title: str, columns: list[str], cells) -> None:
+        t = Table(title=title, title_justify="left")
+        for col in columns:
+            t.add_column(col, justify="left" if col == "driver" else "right")
+        for group, gm in groups:
+            members = [s for s in result.sets if s.group == group]
+            t.add_row(f"[bold]{escape(group)}[/]", *([""] * (len(columns) - 1)))
+            for s in members:
+                t.add_row("  " + escape(s.label), *cells(s.metrics))
+            if len(members) > 1:
+                t.add_row(f"  [bold]all {len(members)}[/]", *cells(gm), style="bold")
+        out.print(t)
+
+    table(f"Drive quality: {ev.robots} robots with unknown anchors (seed {ev.seed}), {cfg.environment.max_steps} steps",
+          ["driver", "valid", "< 150", "direction", "progress m", "rope mm/step"],
+          lambda m: [f"{m['valid_fraction']:.1%}", str(m["short_drives"]), f"{m['directionality']:.2f}",
+                     f"{m['progress']:.3f}", f"{m['rope_speed'] * 1e3:.2f}"])
+    table(f"Tensions (all driven points) and orientation (valid points)",
+          ["driver", f"in [{mech.tension_min:g}, {mech.tension_max:g}] N", "min..max N", "alpha rad", "beta rad", "gamma rad"],
+          lambda m: [f"{m['in_range']:.1%}", f"{m['tension_min']:.0f}..{m['tension_max']:.0f}", _range(m["alpha_min"], m["alpha_max"]),
+                     _range(m["beta_min"], m["beta_max"]), _range(m["gamma_min"], m["gamma_max"])])
+    cover = Table(title=f"Workspace coverage by each group's valid points ({ev.coverage_cell:g} m x-y cells)", title_justify="left")
+    for col in ("group", "valid", "progress m", "cells", "share", "evenness"):
+        cover.add_column(col, justify="left" if col == "group" else "right")
+    for group, gm in groups:
+        cover.add_row(escape(group), f"{gm['valid_fraction']:.1%}", f"{gm['progress']:.3f}", str(gm["cells"]),
+                      f"{gm['cells_fraction']:.1%}", f"{gm['evenness']:.2f}")
+    out.print(cover)
+    out.print(f"{len(result.sets)} drivers x {ev.robots} robots in {result.seconds:.1f} s. valid: points before a drive's first "
+              "violated constraint; in range: all driven points, also after a violation; evenness: spread of the valid "
+              "points over 8 directions around Pos0 (1 = even).")

@@ -6,6 +6,15 @@ import pytest
 from cdpr_ti.apps.drive_quality import Drives, quality
 
 
+def drives_of(positions, valid_steps):
+    """Drives with these positions (R, T + 1, 3) whose first violation comes after ``valid_steps`` valid points."""
+    R, T1 = positions.shape[:2]
+    poses = np.zeros((R, T1, 6))
+    poses[..., :3] = positions
+    valid = np.arange(T1)[None, :] <= np.asarray(valid_steps)[:, None]
+    return Drives(poses, np.full((R, T1, 8), 20.0), np.zeros((R, T1, 8)), valid, np.zeros((R, 8, 3)))
+
+
 def straight(direction, speed, valid, steps=200):
     pos = np.zeros((steps + 1, 3))
     pos[:, 2] = 0.75
@@ -15,7 +24,7 @@ def straight(direction, speed, valid, steps=200):
 
 
 def test_a_drive_that_violates_at_step_120_counts_120_points():
-    drives = Drives(np.stack([straight([1, 0, 0], 0.004, 120), straight([1, 0, 0], 0.004, 200)]), np.array([120, 200]), 200)
+    drives = drives_of(np.stack([straight([1, 0, 0], 0.004, 120), straight([1, 0, 0], 0.004, 200)]), [120, 200])
     q = quality(drives, (0.8, 0.0, 0.75))
     assert q["valid_fraction"] == pytest.approx(320 / 400)
     assert q["short_drives"] == 1
@@ -24,7 +33,7 @@ def test_a_drive_that_violates_at_step_120_counts_120_points():
 
 
 def test_directionality_and_progress_of_sideways_and_backward_drives():
-    drives = Drives(np.stack([straight([0, 1, 0], 0.002, 200), straight([-1, 0, 0], 0.002, 200)]), np.array([200, 200]), 200)
+    drives = drives_of(np.stack([straight([0, 1, 0], 0.002, 200), straight([-1, 0, 0], 0.002, 200)]), [200, 200])
     q = quality(drives, (0.8, 0.0, 0.75))
     assert q["directionality"] == pytest.approx((0.0 - 1.0) / 2)
     assert q["progress"] == pytest.approx((0.0 - 0.4) / 2)
@@ -32,6 +41,6 @@ def test_directionality_and_progress_of_sideways_and_backward_drives():
 
 
 def test_a_drive_that_does_not_move_scores_zero_direction():
-    drives = Drives(np.stack([straight([1, 0, 0], 0.0, 200)]), np.array([200]), 200)
+    drives = drives_of(np.stack([straight([1, 0, 0], 0.0, 200)]), [200])
     q = quality(drives, (0.4, -0.4, 0.75))
     assert q["directionality"] == 0.0 and q["progress"] == 0.0

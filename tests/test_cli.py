@@ -212,3 +212,66 @@ def test_simulate_bad_set_is_rejected_before_running():
 def test_simulate_missing_config_file(tmp_path):
     text = assert_clean_error(invoke("simulate", "-n", "2", "--steps", "1", "--config", str(tmp_path / "gone.toml")))
     assert "no such file" in text and "gone.toml" in text
+
+
+# -- evaluate --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from cdpr_ti.apps.train import train
+
+    run = tmp_path_factory.mktemp("runs") / "target_y"
+    cfg = load_config(overrides=[
+        "training.total_steps=2048", "training.num_envs=32", "training.eval_every=2048", "training.eval_robots=4",
+        "agent.learning_starts=512", "agent.hidden=[16, 16]", "agent.batch_size=32", "environment.target=[0.0, 0.8, 0.75]",
+        "environment.episode_duration=0.5",
+    ])
+    train(cfg, run)
+    return run
+
+
+def test_evaluate_prints_the_tables_and_writes_every_file(tiny_run, tmp_path):
+    import json
+
+    args = ["evaluate", str(tiny_run), "--robots", "3", "--rotate", "-45", "--set", "evaluation.baseline_speeds=[0.001]",
+            "--json", str(tmp_path / "e.json"), "--rrd", str(tmp_path / "e.rrd"), "--png", str(tmp_path / "e.png")]
+    result = runner.invoke(app, args, env={"COLUMNS": "200"})  # wide enough that no table cell wraps
+    assert result.exit_code == 0, all_output(result)
+    text = " ".join(result.stdout.split())
+    for phrase in ("Drive quality", "Tensions", "Workspace coverage", "agent, no compensator", "agent, robots rotated -45 deg",
+                   "nominal model, 1 mm/step", "true model, 1 mm/step", "target_y"):
+        assert phrase in text, phrase
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert data["robots"] == 3 and data["steps"] == 20
+    for name in ("e.rrd", "e.npz", "e.png"):
+        assert (tmp_path / name).stat().st_size > 0, name
+
+
+def test_evaluate_without_runs_drives_the_baselines(tmp_path):
+    result = invoke("evaluate", "--robots", "2", "--set", "environment.episode_duration=0.25", "--no-rrd",
+                    "--trajectories", str(tmp_path / "t.npz"))
+    assert result.exit_code == 0, all_output(result)
+    assert "true model, 0.5 mm/step" in " ".join(result.stdout.split())
+    assert (tmp_path / "t.npz").is_file()
+
+
+@pytest.mark.parametrize(
+    "args, field",
+    [
+        (["/nonexistent/run"], "RUN_DIR"),
+        (["--robots", "0"], "evaluation.robots"),
+        (["--which", "first"], "evaluation.policy"),
+        (["--set", "evaluation.baseline_speeds=[0.01]"], "evaluation.baseline_speeds"),
+        (["--set", "evaluation.seeds=3"], "evaluation.seeds"),
+    ],
+)
+def test_evaluate_rejects_bad_input_naming_the_field(args, field):
+    text = assert_clean_error(invoke("evaluate", *args, "--no-rrd", "--set", "environment.episode_duration=0.25"))
+    assert field in text
+
+
+def test_evaluate_reports_a_run_without_a_policy(tmp_path):
+    (tmp_path / "config.toml").write_text(to_toml(load_config()))
+    text = assert_clean_error(invoke("evaluate", str(tmp_path), "--no-rrd"))
+    assert "no trained policy" in text

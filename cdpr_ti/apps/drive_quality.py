@@ -12,15 +12,41 @@ from cdpr_ti.envs.task import DriveTask
 from cdpr_ti.sim.batch import draw_anchors
 from cdpr_ti.sim.geometry import pretension_for
 
+# A controller gets the task and the step index and returns normalized actions (N, n) in [-1, 1].
+Controller = Callable[[DriveTask, int], np.ndarray]
+
 
 @dataclass
 class Drives:
-    """positions (R, T + 1, 3) m of the platform origin (row 0: start); valid_steps (R,): steps before the first
-    violated constraint (a drive that violates at step index k counts k valid points)."""
+    """R robots driven for T control steps; point 0 is the start, point t the state after step t.
 
-    positions: np.ndarray
-    valid_steps: np.ndarray
-    max_steps: int
+    poses (R, T + 1, 6) world frame, m and rad; tensions (R, T + 1, n) N; rope_commands (R, T + 1, n) m reeled in
+    since the start; valid (R, T + 1) bool, every constraint met at that point (point 0: True); anchors (R, n, 3) m.
+    Robots are driven for all T steps; the data of a drive is its points before the first violation.
+    """
+
+    poses: np.ndarray
+    tensions: np.ndarray
+    rope_commands: np.ndarray
+    valid: np.ndarray
+    anchors: np.ndarray
+
+    @property
+    def max_steps(self) -> int:
+        return self.poses.shape[1] - 1
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(R, T + 1, 3) platform origin, m."""
+        return self.poses[..., :3]
+
+    @property
+    def valid_steps(self) -> np.ndarray:
+        """(R,) valid points before the first violation: a drive whose step k (0-based) is the first to violate a
+        constraint counts k points; one that never violates counts T."""
+        ok = self.valid[:, 1:]
+        first_bad = np.where(ok.all(axis=1), ok.shape[1], np.argmin(ok, axis=1))
+        return first_bad.astype(np.int64)
 
 
 def evaluation_anchors(cfg: Config, count: int, seed: int) -> np.ndarray:
@@ -40,39 +66,41 @@ def drive_config(cfg: Config, compensator: bool = True) -> Config:
     })
 
 
-def drive(cfg: Config, act: Callable[[np.ndarray], np.ndarray], anchors: np.ndarray) -> Drives:
-    """Drive every robot with ``act`` (obs (R, obs_dim) -> actions (R, n)) until its first violation or Tf/Ts steps."""
-    task = DriveTask(cfg, len(anchors), anchors=anchors)
+def policy_controller(act: Callable[[np.ndarray], np.ndarray]) -> Controller:
+    """A controller from a policy: observations (N, obs_dim) -> actions (N, n)."""
+    return lambda task, step: act(task.observation())
+
+
+def drive(cfg: Config, controller: Controller, anchors: np.ndarray, frame_yaw: float = 0.0) -> Drives:
+    """Drive every robot for Tf/Ts steps with ``controller``, recording poses, tensions, rope commands and validity."""
+    task = DriveTask(cfg, len(anchors), anchors=anchors, frame_yaw=frame_yaw)
     task.reset()
-    T = task.max_steps
-    positions = np.zeros((len(anchors), T + 1, 3))
-    positions[:, 0] = task.sim.position
-    alive = np.ones(len(anchors), dtype=bool)
-    valid = np.zeros(len(anchors), dtype=np.int64)
+    R, T, n = len(anchors), task.max_steps, cfg.mechanism.num_cables
+    poses, tensions, ropes = np.zeros((R, T + 1, 6)), np.zeros((R, T + 1, n)), np.zeros((R, T + 1, n))
+    valid = np.ones((R, T + 1), dtype=bool)
+    poses[:, 0], tensions[:, 0] = task.sim.pose, task.sim.tension
     for t in range(T):
-        _, _, _, info = task.step(act(task.observation()), frozen=~alive)
-        alive &= info["valid"]
-        valid += alive
-        positions[:, t + 1] = np.where(alive[:, None], info["pose"][:, :3], positions[:, t])
-        if not alive.any():
-            positions[:, t + 2:] = positions[:, t + 1:t + 2]
-            break
-    return Drives(positions, valid, T)
+        _, _, _, info = task.step(controller(task, t))
+        poses[:, t + 1], tensions[:, t + 1], ropes[:, t + 1] = task.sim.pose, info["tension"], info["rope_command"]
+        valid[:, t + 1] = info["valid"]
+    return Drives(poses, tensions, ropes, valid, np.asarray(anchors, dtype=float))
 
 
 def quality(drives: Drives, target) -> dict[str, float]:
-    """valid_fraction (of planned points), short_drives (< 150 valid points), directionality (mean cosine between
-    each drive's displacement and the direction to the target), progress (mean displacement along it, m)."""
+    """valid_fraction (of planned points), short_drives (< 150 valid points of 200), directionality (mean cosine
+    between each drive's displacement and the direction to the target), progress (mean displacement along it, m).
+    Displacements are taken at each drive's last valid point."""
+    valid_steps = drives.valid_steps
     start = drives.positions[:, 0]
-    end = drives.positions[np.arange(len(start)), drives.valid_steps]
-    direction = np.asarray(target) - start
+    end = drives.positions[np.arange(len(start)), valid_steps]
+    direction = np.asarray(target, dtype=float) - start
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     disp = end - start
     length = np.linalg.norm(disp, axis=1)
     cos = np.where(length > 1e-9, (disp * direction).sum(1) / np.maximum(length, 1e-12), 0.0)
     return {
-        "valid_fraction": float(drives.valid_steps.sum() / (len(start) * drives.max_steps)),
-        "short_drives": int((drives.valid_steps < 150 * drives.max_steps / 200).sum()),
+        "valid_fraction": float(valid_steps.sum() / (len(start) * drives.max_steps)),
+        "short_drives": int((valid_steps < 150 * drives.max_steps / 200).sum()),
         "directionality": float(cos.mean()),
         "progress": float((disp * direction).sum(1).mean()),
     }

@@ -19,7 +19,7 @@ import torch
 
 from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, ReplayBuffer
 from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
-from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
+from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
 from cdpr_ti.config import Config, load_config, make_config, to_toml
 from cdpr_ti.envs.vector import CDPRVectorEnv
 
@@ -64,7 +64,7 @@ def score(q: dict) -> float:
 def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
     """Drive quality of ``act`` on ``robots`` unknown robots (seeded set) with drive constraints and compensator."""
     dcfg = drive_config(cfg)
-    return quality(drive(dcfg, act, evaluation_anchors(dcfg, robots, seed)), dcfg.environment.target)
+    return quality(drive(dcfg, policy_controller(act), evaluation_anchors(dcfg, robots, seed)), dcfg.environment.target)
 
 
 def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: Callable[[Progress], None] | None = None) -> dict:

@@ -270,6 +270,29 @@ class Training(Section):
     device: Literal["cpu", "cuda", "auto"] = Field("auto", description="Torch device; 'auto' follows simulation.arch.")
 
 
+class Evaluation(Section):
+    """How `cdpr-ti evaluate` drives agents and baselines on unknown robots (paper Section 4, Figures 6, 7, 10)."""
+
+    robots: Annotated[int, Field(ge=1, le=65536)] = Field(100, description="Robots with randomly drawn anchors, driven by every agent.")
+    seed: int = Field(999, description="Seed of the evaluation robots (keep it apart from training.seed and training.eval_seed).")
+    policy: Literal["best", "last"] = Field("best", description="Which policy of a run directory drives: best-scoring or latest.")
+    compensator: bool = Field(True, description="Drive with the tension compensator (paper: yes).")
+    compare_compensator: bool = Field(True, description="Also drive every agent without the compensator (Figure 6a-c vs d-f).")
+    baselines: bool = Field(True, description="Drive the model-based baselines (nominal and true anchors) on the same robots.")
+    baseline_speeds: list[Annotated[float, Field(gt=0)]] = Field(
+        [0.0005, 0.001, 0.002],
+        description="Largest rope change per control step of the model-based baselines, m (one baseline run per speed).",
+    )
+    rotate_deg: float = Field(
+        0.0, description="Section 5: also drive robots whose anchors are rotated by this angle about z, through the rotated frame, deg."
+    )
+    coverage_cell: Positive = Field(0.1, description="Edge of the x-y cells counted by the coverage metric, m.")
+    recorded_robots: Annotated[int, Field(ge=0)] = Field(
+        20, description="Robots per driver with their own subtree in the Rerun recording (ropes, platform, tension and "
+        "pose plots; ~60 kB each); the trajectories of all robots are always recorded."
+    )
+
+
 class Config(Section):
     """Root of the configuration tree."""
 
@@ -281,6 +304,7 @@ class Config(Section):
     compensator: Compensator = Field(default_factory=Compensator)
     agent: Agent = Field(default_factory=Agent)
     training: Training = Field(default_factory=Training)
+    evaluation: Evaluation = Field(default_factory=Evaluation)
 
     @model_validator(mode="after")
     def _nominal_geometry_is_drivable(self) -> "Config":

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from cdpr_ti.config import Config
+from cdpr_ti.config import Config, make_config
 from cdpr_ti.sim.batch import BatchSim
-from cdpr_ti.sim.geometry import active_axes
+from cdpr_ti.sim.geometry import active_axes, rotate_pose_z, rotation_z
 from cdpr_ti.sim.model import RUNNING
 
 
@@ -53,13 +53,26 @@ def shaped_reward(cfg: Config, dist_before, dist_after, dist_initial, euler, ten
     )
 
 
-class DriveTask:
-    """N robots driven toward ``environment.target``; see the README for the observation layout."""
+def rotated_robot_config(cfg: Config, angle: float) -> Config:
+    """The configured robot turned as a whole by ``angle`` rad about the world z axis: nominal anchors and Pos0."""
+    anchors = np.asarray(cfg.mechanism.anchors, dtype=float) @ rotation_z(angle).T
+    pose0 = rotate_pose_z(np.asarray(cfg.mechanism.initial_pose, dtype=float), angle)
+    return make_config(cfg, overrides={"mechanism.anchors": anchors.tolist(), "mechanism.initial_pose": pose0.tolist()})
 
-    def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None):
+
+class DriveTask:
+    """N robots driven toward ``environment.target``; see the README for the observation layout.
+
+    ``frame_yaw`` (rad, Section 5): the robots are the configured ones turned by this angle about the world z
+    axis (given ``anchors`` are world anchors of such robots). Observations, constraints and reward see poses
+    in the robot's own (unturned) frame, so an agent trained on the configured robot drives the turned one.
+    """
+
+    def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None, frame_yaw: float = 0.0):
         self.cfg = cfg
         self.num_envs = num_envs
-        self.sim = BatchSim(cfg, num_envs, anchors=anchors)
+        self.frame_yaw = float(frame_yaw)
+        self.sim = BatchSim(rotated_robot_config(cfg, frame_yaw) if frame_yaw else cfg, num_envs, anchors=anchors)
         self.given_anchors = anchors is not None
         mech, env = cfg.mechanism, cfg.environment
         self.n = mech.num_cables
@@ -79,6 +92,11 @@ class DriveTask:
         self.compensate = compensator_active(cfg)
 
     # -- observation ------------------------------------------------------------------------------
+    def pose(self) -> np.ndarray:
+        """(N, 6) platform poses in the robot's frame (the world frame unless ``frame_yaw`` is set), m and rad."""
+        pose = self.sim.pose
+        return rotate_pose_z(pose, -self.frame_yaw) if self.frame_yaw else pose
+
     def frame(self, pose: np.ndarray, tension: np.ndarray) -> np.ndarray:
         """(N, frame_dim): pose offset / Pos_b on the active axes, tensions mapped [F_min, F_max] -> [-1, 1], extras."""
         mech, obs = self.cfg.mechanism, self.cfg.environment.observation
@@ -112,7 +130,7 @@ class DriveTask:
         self.sim.reset(mask)
         self.steps[mask] = 0
         self.last_action[mask] = 0.0
-        pose = self.sim.pose
+        pose = self.pose()
         self.dist[mask] = np.linalg.norm(pose[mask, :3] - self.target, axis=1)
         self._push(self.frame(pose, self.sim.tension), mask)
 
@@ -130,7 +148,7 @@ class DriveTask:
         self.sim.step(delta)
         self.last_action = action
         self.steps += 1
-        pose, tension, status = self.sim.pose, self.sim.tension, self.sim.status
+        pose, tension, status = self.pose(), self.sim.tension, self.sim.status
         mech = self.cfg.mechanism
         over = (tension > mech.tension_max).any(axis=1)
         under = (tension < mech.tension_min).any(axis=1)

@@ -102,7 +102,7 @@ class Pretension:
 def solve_pretension(
     structure: np.ndarray,
     external: np.ndarray,
-    lower: float,
+    lower: float | np.ndarray,
     upper: float,
     target: float | np.ndarray,
     chunk: int = 4096,
@@ -113,7 +113,7 @@ def solve_pretension(
     f = f_p + N lam with N an orthonormal null-space basis, so the problem is the Euclidean projection
     of lam* = N^T (target - f_p) onto a polytope of dimension m = n - rank; the optimum is the
     projection onto the affine hull of one set of at most m active bounds, and every such set is tried.
-    structure (N, d, n), external (N, d) (wrench to balance, e.g. gravity). Returns f (N, n).
+    structure (N, d, n), external (N, d) (wrench to balance, e.g. gravity); ``lower`` a number or (N, n). Returns f (N, n).
     """
     structure = np.asarray(structure, dtype=float)
     num, dofs, n = structure.shape
@@ -129,7 +129,8 @@ def solve_pretension(
     target = np.broadcast_to(np.asarray(target, dtype=float), (n,))
     for start in range(0, num, chunk):
         sl = slice(start, min(num, start + chunk))
-        f, ok, rk = _solve_chunk(structure[sl], np.asarray(external, dtype=float)[sl], lower, upper, target, subsets, m)
+        low = lower[sl] if np.ndim(lower) == 2 else lower
+        f, ok, rk = _solve_chunk(structure[sl], np.asarray(external, dtype=float)[sl], low, upper, target, subsets, m)
         tension[sl], feasible[sl], rank_ok[sl] = f, ok, rk
     return Pretension(tension, feasible, rank_ok)
 
@@ -183,21 +184,59 @@ def gravity_wrench(mass: float, gravity, num: int) -> np.ndarray:
     return w
 
 
+def tension_distribution(mechanism, anchors: np.ndarray, poses: np.ndarray, lower: np.ndarray | None = None) -> Pretension:
+    """Static tensions holding the platform against gravity at given poses, per the mechanism's limits and margin.
+
+    anchors (N, n, 3) m; poses (N, 6) m and rad. The closest tensions to ``target_pretension`` inside
+    [F_min + margin, F_max - margin] that balance gravity (see :func:`solve_pretension`). ``lower`` (N, n) N
+    raises the lower bound per rope (never below F_min + margin).
+    """
+    anchors = np.asarray(anchors, dtype=float)
+    poses = np.asarray(poses, dtype=float)
+    num = anchors.shape[0]
+    rot = euler_to_matrix(poses[:, 3:])
+    com_local = np.asarray(mechanism.center_of_mass, float)
+    b_com = np.asarray(mechanism.attachments, float) - com_local
+    com = poses[:, :3] + rot @ com_local
+    axes = list(active_axes(mechanism.dof))
+    W = structure_matrix(anchors, b_com, com, rot)[:, axes, :]
+    ext = gravity_wrench(mechanism.mass, mechanism.gravity, num)[:, axes]
+    margin = mechanism.pretension_margin
+    floor = mechanism.tension_min + margin
+    if lower is not None:
+        floor = np.maximum(np.asarray(lower, dtype=float), floor)
+    return solve_pretension(W, ext, floor, mechanism.tension_max - margin, mechanism.target_pretension)
+
+
 def pretension_for(mechanism, anchors: np.ndarray) -> Pretension:
     """Pretension at Pos0 of each robot with anchors (N, n, 3) m, per the mechanism's limits and margin."""
     anchors = np.asarray(anchors, dtype=float)
-    num = anchors.shape[0]
-    pose0 = np.asarray(mechanism.initial_pose, dtype=float)
-    rot0 = np.broadcast_to(euler_to_matrix(pose0[3:]), (num, 3, 3))
-    b_com = np.asarray(mechanism.attachments, float) - np.asarray(mechanism.center_of_mass, float)
-    com0 = np.broadcast_to(pose0[:3] + rot0[0] @ np.asarray(mechanism.center_of_mass, float), (num, 3))
-    axes = list(active_axes(mechanism.dof))
-    W = structure_matrix(anchors, b_com, com0, rot0)[:, axes, :]
-    ext = gravity_wrench(mechanism.mass, mechanism.gravity, num)[:, axes]
-    margin = mechanism.pretension_margin
-    return solve_pretension(
-        W, ext, mechanism.tension_min + margin, mechanism.tension_max - margin, mechanism.target_pretension
-    )
+    poses = np.broadcast_to(np.asarray(mechanism.initial_pose, dtype=float), (anchors.shape[0], 6))
+    return tension_distribution(mechanism, anchors, poses)
+
+
+def rope_lengths(mechanism, anchors: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(N, n) straight-line rope lengths, m, for anchors (N, n, 3) and platform poses (N, 6)."""
+    rot = euler_to_matrix(np.asarray(poses, dtype=float)[:, 3:])
+    points = np.asarray(poses, dtype=float)[:, None, :3] + np.einsum("nij,cj->nci", rot, np.asarray(mechanism.attachments, float))
+    return np.linalg.norm(np.asarray(anchors, dtype=float) - points, axis=-1)
+
+
+def rotation_z(angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` rad about the world z axis."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotate_pose_z(poses: np.ndarray, angle: float) -> np.ndarray:
+    """(..., 6) poses of a platform rotated with the whole robot by ``angle`` rad about the world z axis.
+
+    With Z-Y-X angles a world z rotation adds to gamma (wrapped to [-pi, pi)); alpha and beta are unchanged.
+    """
+    poses = np.array(poses, dtype=float)
+    poses[..., :3] = poses[..., :3] @ rotation_z(angle).T
+    poses[..., 5] = (poses[..., 5] + angle + np.pi) % (2 * np.pi) - np.pi
+    return poses
 
 
 def check_nominal_geometry(mechanism) -> None:

@@ -1,0 +1,1 @@
+"""Adapters from the applications to the outside: Rerun recordings, PNG summaries, hardware."""

@@ -1,0 +1,105 @@
+"""Model-based baselines: inverse kinematics along the straight line to the target with a tension distribution.
+
+This is how a user drives a robot whose geometry they believe they know: plan platform poses on the
+straight line from Pos0 to the target (orientation held at Pos0's) at a given rope speed, compute at each
+pose the rope lengths and a tension distribution from the *believed* anchors (and the known rope stiffness
+and damping), and command the unstretched lengths that produce those tensions. The compensator, when on,
+adds its reel-in to these commands as it does to an agent's. Believing the nominal anchors is the realistic
+case; believing the true anchors is the upper bound that needs the knowledge the RL method avoids.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cdpr_ti.config import Config
+from cdpr_ti.envs.task import DriveTask
+from cdpr_ti.sim.geometry import rope_lengths, tension_distribution
+
+PLAN_POINTS = 51  # poses on the straight line where rope lengths are computed (interpolated between)
+TENSION_EVERY = 4  # control steps between tension-distribution solves (interpolated between)
+RAMP_TIME = 0.25  # s to reach (and to leave) the cruise speed: a trapezoidal speed profile along the line
+
+
+def trapezoid(total: float, speed: float, ramp_steps: float, steps: int) -> np.ndarray:
+    """(steps + 1,) distance covered after each step of a trapezoidal profile: accelerate over ``ramp_steps`` to
+    ``speed`` per step, cruise, decelerate to stop exactly at ``total`` (a triangle if ``total`` is short)."""
+    t = np.arange(steps + 1, dtype=float)
+    if total <= 0.0:
+        return np.zeros(steps + 1)
+    ramp = max(ramp_steps, 1e-9)
+    accel = speed / ramp
+    if total < speed * ramp:  # never reaches cruise speed: shorter ramps to a lower peak, same acceleration
+        ramp = np.sqrt(total / accel)
+        speed = accel * ramp
+    end = total / speed + ramp  # the profile stops here
+    dist = np.where(t < ramp, 0.5 * accel * t**2, speed * (t - 0.5 * ramp))
+    dist = np.where(t > end - ramp, total - 0.5 * accel * np.clip(end - t, 0.0, None) ** 2, dist)
+    return np.clip(dist, 0.0, total)
+
+
+def plan_rope_commands(cfg: Config, believed_anchors: np.ndarray, target, speed: float) -> np.ndarray:
+    """Per-step rope commands (R, T, n), m reeled in, along the straight line Pos0 -> target under the believed geometry.
+
+    believed_anchors (R, n, 3) m. The platform advances on the rope "arc length" (the largest single-rope length
+    change, accumulated along the line) with a trapezoidal profile of cruise ``speed`` m per step, stopping at the
+    target or where the believed model has no tension distribution. The unstretched length commanded is
+    ``L - (f - c dL/dt) / k``: f the tension distribution at the planned pose; when the rope damping acts on dL/dt
+    (simulation.damping_rate 'geometric') the damping force is fed forward, and a lengthening rope, which carries at
+    least c dL/dt however little it is stretched, gets its lower tension bound raised by that much.
+    """
+    mech, env = cfg.mechanism, cfg.environment
+    believed = np.asarray(believed_anchors, dtype=float)
+    R, n = believed.shape[:2]
+    T, Ts, k, c = env.max_steps, env.control_period, mech.rope_stiffness, mech.rope_damping
+    geometric = cfg.simulation.damping_rate == "geometric"
+    pose0 = np.asarray(mech.initial_pose, dtype=float)
+    line = np.asarray(target, dtype=float) - pose0[:3]
+
+    def poses_at(frac: np.ndarray) -> np.ndarray:  # (M,) fractions of the line -> (M, 6) poses
+        out = np.repeat(pose0[None], len(frac), axis=0)
+        out[:, :3] += frac[:, None] * line
+        return out
+
+    grid = np.linspace(0.0, 1.0, PLAN_POINTS)
+    grid_lengths = rope_lengths(mech, np.repeat(believed, PLAN_POINTS, 0), np.tile(poses_at(grid), (R, 1))).reshape(R, PLAN_POINTS, n)
+    arc = np.concatenate([np.zeros((R, 1)), np.cumsum(np.abs(np.diff(grid_lengths, axis=1)).max(axis=2), axis=1)], axis=1)
+    frac = np.stack([np.interp(trapezoid(arc[r, -1], speed, RAMP_TIME / Ts, T), arc[r], grid) for r in range(R)])  # (R, T+1)
+
+    solve_at = np.unique(np.r_[np.arange(0, T + 1, TENSION_EVERY), T])
+    flat_anchors = np.repeat(believed, len(solve_at), 0)
+    flat_poses = poses_at(frac[:, solve_at].reshape(-1))
+    L = rope_lengths(mech, np.repeat(believed, T + 1, 0), poses_at(frac.reshape(-1))).reshape(R, T + 1, n)
+    rate = np.gradient(L, Ts, axis=1)  # dL/dt along the plan, m/s
+    lower = None
+    if geometric:
+        lower = (mech.tension_min + mech.pretension_margin + c * np.maximum(rate[:, solve_at], 0.0)).reshape(-1, n)
+    dist = tension_distribution(mech, flat_anchors, flat_poses, lower=lower)
+    feasible = dist.feasible.reshape(R, len(solve_at))
+    f_knots = np.nan_to_num(dist.tension).reshape(R, len(solve_at), n)
+    f = np.stack([np.stack([np.interp(np.arange(T + 1), solve_at, f_knots[r, :, i]) for i in range(n)], -1) for r in range(R)])
+    rest = L - (f - (c * rate if geometric else 0.0)) / k
+    # Stop (hold the last commanded lengths) from the first pose where the believed model has no solution.
+    stop = np.where(feasible.all(axis=1), T + 1, solve_at[np.argmin(feasible, axis=1)])
+    for r in range(R):
+        if stop[r] <= T:
+            rest[r, max(stop[r] - TENSION_EVERY, 0):] = rest[r, max(stop[r] - TENSION_EVERY, 0)]
+    return rest[:, :-1] - rest[:, 1:]  # reeling in shortens the unstretched length
+
+
+class ModelBasedController:
+    """Plays precomputed rope commands (R, T, n) m as normalized actions (the compensator, if on, adds to them).
+
+    ``believed_anchors`` (R, n, 3), or (1, n, 3) for one belief shared by all robots (e.g. the nominal anchors).
+    """
+
+    def __init__(self, cfg: Config, believed_anchors: np.ndarray, target, speed: float):
+        if speed > cfg.environment.action_bound:
+            raise ValueError(
+                f"evaluation.baseline_speeds: {speed} m/step exceeds environment.action_bound = {cfg.environment.action_bound} m"
+            )
+        commands = plan_rope_commands(cfg, believed_anchors, target, speed)
+        self.actions = np.clip(commands / cfg.environment.action_bound, -1.0, 1.0)
+
+    def __call__(self, task: DriveTask, step: int) -> np.ndarray:
+        return np.broadcast_to(self.actions[:, step], (task.num_envs, self.actions.shape[2]))
