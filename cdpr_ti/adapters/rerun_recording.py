@@ -61,8 +61,10 @@ def blueprint(evaluation: Evaluation) -> rrb.Blueprint:
     groups = list(evaluation.groups)
     first = evaluation.sets[0]
     focus = robot_path(first, 0)
+    pose0 = np.asarray(evaluation.config.mechanism.initial_pose[:3], dtype=float)
+    eye = rrb.EyeControls3D(position=pose0 + [2.4, -3.0, 2.0], look_target=pose0, eye_up=[0.0, 0.0, 1.0])
     overview = rrb.Tabs(*[
-        rrb.Spatial3DView(name=f"All drives: {g}", origin="/",
+        rrb.Spatial3DView(name=f"All drives: {g}", origin="/", eye_controls=eye,
                           contents=["+ /frame/**", "+ /targets/**", f"+ /trajectories/{slug(g)}/**"])
         for g in groups
     ])
@@ -72,7 +74,8 @@ def blueprint(evaluation: Evaluation) -> rrb.Blueprint:
     if partner is not None:
         plots.append(rrb.TimeSeriesView(name=f"Tensions, {partner.group} (robot 0)", origin=f"{robot_path(partner, 0)}/tension"))
     detail = rrb.Vertical(
-        rrb.Spatial3DView(name=f"Robot 0, {first.group}: {first.label}", origin="/", contents=["+ /frame/**", f"+ {focus}/**"]),
+        rrb.Spatial3DView(name=f"Robot 0, {first.group}: {first.label}", origin="/", eye_controls=eye,
+                          contents=["+ /frame/**", f"+ {focus}/**"]),
         rrb.Horizontal(*plots),
         rrb.Horizontal(
             rrb.TimeSeriesView(name="Position (m)", origin=f"{focus}/position"),
@@ -80,7 +83,8 @@ def blueprint(evaluation: Evaluation) -> rrb.Blueprint:
         ),
         row_shares=[2, 2, 1],
     )
-    return rrb.Blueprint(rrb.Horizontal(overview, detail, column_shares=[1, 1]), collapse_panels=True)
+    return rrb.Blueprint(rrb.Horizontal(overview, detail, column_shares=[1, 1]), rrb.TimePanel(timeline="step", state="collapsed"),
+                         collapse_panels=True)
 
 
 def _log_static_scene(rec: rr.RecordingStream, evaluation: Evaluation) -> None:
@@ -89,15 +93,16 @@ def _log_static_scene(rec: rr.RecordingStream, evaluation: Evaluation) -> None:
     lo = np.minimum(nominal.min(axis=0), 0.0)
     hi = nominal.max(axis=0)
     lo[2] = 0.0
-    rec.log("/frame", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(180, 180, 180)], radii=0.005), static=True)
+    wire = rr.components.FillMode.MajorWireframe
+    rec.log("/frame", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(150, 150, 150)], radii=0.004, fill_mode=wire), static=True)
     rec.log("/frame/nominal_anchors", rr.Points3D(nominal, radii=0.02, colors=[(60, 60, 60)],
                                                   labels=[f"A{i + 1}" for i in range(len(nominal))]), static=True)
     edge = cfg.randomization.cube_edge
     rec.log("/frame/anchor_cubes", rr.Boxes3D(centers=nominal, sizes=np.full_like(nominal, edge),
-                                              colors=[(120, 170, 230, 80)], radii=0.002), static=True)
+                                              colors=[(120, 170, 230)], radii=0.002, fill_mode=wire), static=True)
     targets = {tuple(np.round(s.target, 6)): s.label for s in evaluation.sets}
     rec.log("/targets", rr.Points3D(np.array(list(targets)), radii=0.03, colors=[(220, 40, 40)],
-                                    labels=[f"target {t[0]:g}, {t[1]:g}, {t[2]:g}" for t in targets]), static=True)
+                                    labels=[f"({t[0]:.2f}, {t[1]:.2f}, {t[2]:.2f})" for t in targets]), static=True)
 
 
 def _log_set(rec: rr.RecordingStream, evaluation: Evaluation, s: DriveSet, color, detailed: int) -> None:
@@ -147,6 +152,8 @@ def write_recording(evaluation: Evaluation, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"evaluate-{path.stem}")
+    rec.set_log_time_enabled(False)  # only the step and time timelines
+    rec.set_log_tick_enabled(False)
     rec.save(tmp, default_blueprint=blueprint(evaluation))
     _log_static_scene(rec, evaluation)
     members: dict[str, int] = {}
