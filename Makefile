@@ -1,4 +1,5 @@
-# cdpr-ti: `make demo` installs and runs the main job on embedded defaults; `make test` installs and runs the tests.
+# cdpr-ti: `make demo` installs and runs the main job on embedded defaults (train one agent, evaluate it against
+# the model-based baselines, write a Rerun recording and a PNG); `make test` installs and runs the tests.
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -19,7 +20,9 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: install
-	$(VENV)/bin/cdpr-ti simulate
+	rm -rf runs/demo
+	$(VENV)/bin/cdpr-ti train --target 0.8,0,0.75 -o runs/demo
+	$(VENV)/bin/cdpr-ti evaluate runs/demo --rrd recordings/demo.rrd --png recordings/demo.png
 
 test: install
 	$(PY) -m pytest -q
@@ -29,6 +32,7 @@ test-all: install
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py
+	$(PY) benchmarks/evaluate_time.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -303,9 +303,10 @@ def _print_evaluation(result) -> None:
         out.print(t)
 
     table(f"Drive quality: {ev.robots} robots with unknown anchors (seed {ev.seed}), {cfg.environment.max_steps} steps",
-          ["driver", "valid", "< 150", "direction", "progress m", "rope mm/step"],
+          ["driver", "valid", "< 150", "direction", "progress m", "heading deg", "rope mm/step"],
           lambda m: [f"{m['valid_fraction']:.1%}", str(m["short_drives"]), f"{m['directionality']:.2f}",
-                     f"{m['progress']:.3f}", f"{m['rope_speed'] * 1e3:.2f}"])
+                     f"{m['progress']:.3f}", f"{m['heading_deg']:+.0f}" if "heading_deg" in m else "",
+                     f"{m['rope_speed'] * 1e3:.2f}"])
     table(f"Tensions (all driven points) and orientation (valid points)",
           ["driver", f"in [{mech.tension_min:g}, {mech.tension_max:g}] N", "min..max N", "alpha rad", "beta rad", "gamma rad"],
           lambda m: [f"{m['in_range']:.1%}", f"{m['tension_min']:.0f}..{m['tension_max']:.0f}", _range(m["alpha_min"], m["alpha_max"]),
@@ -318,5 +319,5 @@ def _print_evaluation(result) -> None:
                       f"{gm['cells_fraction']:.1%}", f"{gm['evenness']:.2f}")
     out.print(cover)
     out.print(f"{len(result.sets)} drivers x {ev.robots} robots in {result.seconds:.1f} s. valid: points before a drive's first "
-              "violated constraint; in range: all driven points, also after a violation; evenness: spread of the valid "
-              "points over 8 directions around Pos0 (1 = even).")
+              "violated constraint; heading: azimuth of the mean displacement; in range: all driven points, also after a "
+              "violation; evenness: spread of the valid points over 8 directions around Pos0 (1 = even).")

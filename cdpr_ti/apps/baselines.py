@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from cdpr_ti.config import Config
-from cdpr_ti.envs.task import DriveTask
+from cdpr_ti.envs.task import DriveTask, compensator_active
 from cdpr_ti.sim.geometry import rope_lengths, tension_distribution
 
 PLAN_POINTS = 51  # poses on the straight line where rope lengths are computed (interpolated between)
@@ -46,7 +46,8 @@ def plan_rope_commands(cfg: Config, believed_anchors: np.ndarray, target, speed:
     target or where the believed model has no tension distribution. The unstretched length commanded is
     ``L - (f - c dL/dt) / k``: f the tension distribution at the planned pose; when the rope damping acts on dL/dt
     (simulation.damping_rate 'geometric') the damping force is fed forward, and a lengthening rope, which carries at
-    least c dL/dt however little it is stretched, gets its lower tension bound raised by that much.
+    least c dL/dt however little it is stretched, gets its lower tension bound raised by that much. With the
+    compensator on, every rope is planned at least ``pretension_margin`` above its set point.
     """
     mech, env = cfg.mechanism, cfg.environment
     believed = np.asarray(believed_anchors, dtype=float)
@@ -71,9 +72,15 @@ def plan_rope_commands(cfg: Config, believed_anchors: np.ndarray, target, speed:
     flat_poses = poses_at(frac[:, solve_at].reshape(-1))
     L = rope_lengths(mech, np.repeat(believed, T + 1, 0), poses_at(frac.reshape(-1))).reshape(R, T + 1, n)
     rate = np.gradient(L, Ts, axis=1)  # dL/dt along the plan, m/s
-    lower = None
+    # Plan every rope above the compensator's set point when it runs, so that it only acts on model errors.
+    # (raised gradually over the speed ramp, from the pretension's floor at Pos0).
+    floor = np.full(len(solve_at), mech.tension_min + mech.pretension_margin)
+    if compensator_active(cfg):
+        raised = max(floor[0], cfg.compensator.set_point + mech.pretension_margin)
+        floor += (raised - floor) * np.minimum(solve_at * Ts / RAMP_TIME, 1.0)
+    lower = np.broadcast_to(np.tile(floor, R)[:, None], (R * len(solve_at), n))
     if geometric:
-        lower = (mech.tension_min + mech.pretension_margin + c * np.maximum(rate[:, solve_at], 0.0)).reshape(-1, n)
+        lower = lower + (c * np.maximum(rate[:, solve_at], 0.0)).reshape(-1, n)
     dist = tension_distribution(mech, flat_anchors, flat_poses, lower=lower)
     feasible = dist.feasible.reshape(R, len(solve_at))
     f_knots = np.nan_to_num(dist.tension).reshape(R, len(solve_at), n)
