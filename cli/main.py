@@ -177,6 +177,8 @@ def train(
                 summary = run_training(job_cfg, folder, resume=job_cfg is None, on_progress=show)
             except FileNotFoundError as e:
                 fail([("--resume", str(e))])
+            except FileExistsError as e:
+                fail([("--run-dir", str(e))])
         summaries.append((folder, summary))
     table = Table(title="Drive quality (100 unknown robots, drive constraints, compensator)")
     for col in ("run", "valid points", "drives < 150", "directionality", "progress (m)", "wall (s)"):

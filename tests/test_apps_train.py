@@ -80,6 +80,14 @@ def test_train_command_rejects_bad_input_clearly(args, field):
     assert field in result.stderr and "Traceback" not in result.output + result.stderr
 
 
+def test_train_refuses_to_overwrite_a_run(tmp_path):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "metrics.jsonl").write_text("")
+    result = CliRunner().invoke(app, ["train", "-o", str(tmp_path / "r")])
+    assert result.exit_code == 2
+    assert "--run-dir" in result.stderr and "--resume" in result.stderr
+
+
 def test_a_small_training_beats_the_untrained_agent(tmp_path):
     """120k transitions (about a minute here) on the default settings, scored on 50 unseen robots."""
     cfg = load_config(overrides=["training.total_steps=120000", "training.eval_every=120000", "training.eval_robots=50"])

@@ -77,6 +77,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         if not (run_dir / "checkpoint.pt").is_file():
             raise FileNotFoundError(f"--resume: no checkpoint.pt in {run_dir}")
         cfg = load_config(path=run_dir / CONFIG_FILE)
+    elif (run_dir / "checkpoint.pt").exists() or (run_dir / "metrics.jsonl").exists():
+        raise FileExistsError(f"{run_dir} already holds a run: continue it with --resume {run_dir} or choose another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(run_dir / CONFIG_FILE, to_toml(cfg))
     tr, ag = cfg.training, cfg.agent
