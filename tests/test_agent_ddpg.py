@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, ReplayBuffer, RunningNorm, soft_update, td_target
+from cdpr_ti.agent.ddpg import (
+    DDPG, ExplorationNoise, ReplayBuffer, RunningNorm, clip_gradients, smoothed_target_action, soft_update, td_target,
+)
 from cdpr_ti.agent.policy import Agent
 from cdpr_ti.config import load_config
 
@@ -85,6 +87,78 @@ def test_critic_learns_a_known_value_and_actor_climbs_it():
         rew = -((act[:, 0] - 0.5) ** 2)
         agent.update(obs, act, rew, obs, torch.ones(64))
     assert agent.act(torch.zeros(1, 1)).item() == pytest.approx(0.5, abs=0.1)
+
+
+def constant_output(critic, value: float) -> None:
+    """Make a critic answer ``value`` for every input: last layer weights 0, bias value."""
+    last = critic.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(value)
+
+
+def test_twin_critic_target_takes_the_smaller_value():
+    cfg = load_config(overrides={"agent.hidden": [8], "agent.twin_critics": True, "agent.gamma": 0.5})
+    agent = DDPG(3, 2, cfg.agent, torch.device("cpu"))
+    constant_output(agent.critic_target, 3.0)
+    constant_output(agent.critic2_target, 5.0)
+    y = agent.target_value(torch.tensor([1.0, 1.0]), torch.zeros(2, 3), torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(y, torch.tensor([1.0 + 0.5 * 3.0, 1.0]))  # min(3, 5) = 3; terminated: r only
+    constant_output(agent.critic2_target, -4.0)
+    y = agent.target_value(torch.tensor([1.0]), torch.zeros(1, 3), torch.tensor([0.0]))
+    torch.testing.assert_close(y, torch.tensor([1.0 + 0.5 * -4.0]))
+    single = DDPG(3, 2, load_config(overrides={"agent.hidden": [8], "agent.gamma": 0.5}).agent, torch.device("cpu"))
+    assert single.critic2 is None
+    constant_output(single.critic_target, 3.0)
+    torch.testing.assert_close(single.target_value(torch.tensor([1.0]), torch.zeros(1, 3), torch.tensor([0.0])),
+                               torch.tensor([2.5]))
+
+
+def test_target_policy_smoothing_is_clipped_twice():
+    gen = torch.Generator().manual_seed(0)
+    a = torch.tensor([[0.5, 0.95, -0.9]]).repeat(4000, 1)
+    out = smoothed_target_action(a, std=10.0, clip=0.2, generator=gen)  # huge std: almost every draw clips
+    lo, hi = out.min(0).values, out.max(0).values
+    torch.testing.assert_close(lo, torch.tensor([0.3, 0.75, -1.0]))  # 0.5 - 0.2, 0.95 - 0.2, max(-1.1, -1)
+    torch.testing.assert_close(hi, torch.tensor([0.7, 1.0, -0.7]))  # 0.5 + 0.2, min(1.15, 1), -0.9 + 0.2
+    small = smoothed_target_action(a, std=0.01, clip=0.5, generator=gen)[:, 0]
+    assert small.std().item() == pytest.approx(0.01, rel=0.1) and small.mean().item() == pytest.approx(0.5, abs=1e-3)
+    torch.testing.assert_close(smoothed_target_action(a, std=0.0, clip=0.5), a)  # off
+
+
+def test_delayed_policy_updates_move_actor_and_targets_every_kth_step():
+    cfg = load_config(overrides={"agent.hidden": [8], "agent.twin_critics": True, "agent.policy_delay": 3})
+    torch.manual_seed(0)
+    agent = DDPG(3, 2, cfg.agent, torch.device("cpu"))
+    gen = torch.Generator().manual_seed(1)
+    batch = (torch.randn(16, 3, generator=gen), torch.rand(16, 2, generator=gen) * 2 - 1, torch.randn(16, generator=gen),
+             torch.randn(16, 3, generator=gen), torch.zeros(16))
+    snap = lambda m: [p.detach().clone() for p in m.parameters()]  # noqa: E731
+    same = lambda m, ps: all(torch.equal(p, q) for p, q in zip(m.parameters(), ps))  # noqa: E731
+    for k in (1, 2, 3, 4, 5, 6):
+        actor, critic, critic2 = snap(agent.actor), snap(agent.critic), snap(agent.critic2)
+        targets = [snap(agent.actor_target), snap(agent.critic_target), snap(agent.critic2_target)]
+        out = agent.update(*batch)
+        assert not same(agent.critic, critic) and not same(agent.critic2, critic2)  # critics: every update
+        moved = k % 3 == 0
+        assert same(agent.actor, actor) != moved and ("actor_loss" in out) == moved
+        for net, before in zip((agent.actor_target, agent.critic_target, agent.critic2_target), targets):
+            assert same(net, before) != moved
+    restored = DDPG(3, 2, cfg.agent, torch.device("cpu"))
+    restored.load_state_dict(agent.state_dict())
+    assert restored.num_updates == 6
+    assert same(restored.critic2_target, snap(agent.critic2_target))
+
+
+def test_gradient_clipping_caps_the_global_norm():
+    net = torch.nn.Linear(2, 1)
+    net.weight.grad = torch.tensor([[3.0, 0.0]])
+    net.bias.grad = torch.tensor([4.0])  # global norm 5
+    clip_gradients(net, 1.0)
+    torch.testing.assert_close(net.weight.grad, torch.tensor([[0.6, 0.0]]))
+    torch.testing.assert_close(net.bias.grad, torch.tensor([0.8]))
+    clip_gradients(net, 0.0)  # off
+    torch.testing.assert_close(net.bias.grad, torch.tensor([0.8]))
 
 
 def test_save_load_round_trip_gives_identical_actions(tmp_path):

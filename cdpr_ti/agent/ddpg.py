@@ -7,6 +7,12 @@ updated softly (tau), a replay buffer preallocated as tensors, per-robot explora
     y = r + gamma * (1 - terminated) * Q'(s', mu'(s'))      # bootstrap on truncation, never on termination
     critic: minimize (Q(s, a) - y)^2;  actor: maximize Q(s, mu(s));  targets: theta' <- tau theta + (1 - tau) theta'
 
+TD3's three changes are settings of the same update (Fujimoto et al. 2018), each off in plain DDPG:
+    twin_critics:       two critics; y uses min(Q1', Q2'); the actor climbs Q1
+    target_noise:       a' = clip(mu'(s') + clip(N(0, target_noise), +-target_noise_clip), -1, 1)
+    policy_delay:       actor and target networks are updated every policy_delay-th critic update
+and grad_clip (max global gradient norm of each network, 0: off) guards both optimizers.
+
 Shapes: observations (B, obs_dim) float32, actions (B, act_dim) in [-1, 1].
 """
 
@@ -153,6 +159,14 @@ class ExplorationNoise:
         self.state[mask] = 0.0
 
 
+def smoothed_target_action(next_action: torch.Tensor, std: float, clip: float, generator: torch.Generator | None = None):
+    """TD3 target policy smoothing: mu'(s') + clip(N(0, std), +-clip), then clipped to the action range [-1, 1]."""
+    if std <= 0:
+        return next_action
+    eps = torch.randn(next_action.shape, generator=generator, device="cpu").to(next_action)
+    return (next_action + (eps * std).clamp(-clip, clip)).clamp(-1.0, 1.0)
+
+
 def td_target(reward, next_q, terminated, gamma: float) -> torch.Tensor:
     """r + gamma (1 - terminated) Q'(s', mu'(s')): truncated transitions carry their real next observation and
     are bootstrapped; terminated ones are not."""
@@ -166,18 +180,29 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
         t.lerp_(s, tau)
 
 
-class DDPG:
-    """Actor, critic, their targets and optimizers, sharing one observation normalizer."""
+def clip_gradients(module: nn.Module, max_norm: float) -> None:
+    if max_norm > 0:
+        nn.utils.clip_grad_norm_(module.parameters(), max_norm)
 
-    def __init__(self, obs_dim: int, act_dim: int, agent_cfg, device: torch.device):
+
+class DDPG:
+    """Actor, critic (or twin critics), their targets and optimizers, sharing one observation normalizer."""
+
+    def __init__(self, obs_dim: int, act_dim: int, agent_cfg, device: torch.device, generator: torch.Generator | None = None):
         self.cfg, self.device = agent_cfg, device
+        self.gen = generator  # draws the target policy smoothing noise
         self.norm = RunningNorm(obs_dim).to(device)
         self.actor = Actor(obs_dim, act_dim, agent_cfg.hidden).to(device)
         self.critic = Critic(obs_dim, act_dim, agent_cfg.hidden).to(device)
+        # The second critic of TD3 (None in plain DDPG); it only ever enters through min(Q1', Q2') in the target.
+        self.critic2 = Critic(obs_dim, act_dim, agent_cfg.hidden).to(device) if agent_cfg.twin_critics else None
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
+        self.critic2_target = copy.deepcopy(self.critic2)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=agent_cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=agent_cfg.critic_lr)
+        critic_params = list(self.critic.parameters()) + (list(self.critic2.parameters()) if self.critic2 else [])
+        self.critic_opt = torch.optim.Adam(critic_params, lr=agent_cfg.critic_lr)
+        self.num_updates = 0
 
     def policy(self) -> Policy:
         return Policy(self.norm, self.actor)
@@ -186,30 +211,51 @@ class DDPG:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(self.norm(obs.to(self.device, torch.float32)))
 
+    @torch.no_grad()
+    def target_value(self, reward, next_obs_n, terminated) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) Q'(s', a'), with a' smoothed and Q' = min(Q1', Q2') when configured."""
+        next_action = self.actor_target(next_obs_n)
+        next_action = smoothed_target_action(next_action, self.cfg.target_noise, self.cfg.target_noise_clip, self.gen)
+        next_q = self.critic_target(next_obs_n, next_action)
+        if self.critic2 is not None:
+            next_q = torch.minimum(next_q, self.critic2_target(next_obs_n, next_action))
+        return td_target(reward, next_q, terminated, self.cfg.gamma)
+
     def update(self, obs, action, reward, next_obs, terminated) -> dict[str, float]:
         obs_n, next_n = self.norm(obs), self.norm(next_obs)
-        with torch.no_grad():
-            next_q = self.critic_target(next_n, self.actor_target(next_n))
-            y = td_target(reward, next_q, terminated, self.cfg.gamma)
+        y = self.target_value(reward, next_n, terminated)
         critic_loss = ((self.critic(obs_n, action) - y) ** 2).mean()
+        if self.critic2 is not None:
+            critic_loss = critic_loss + ((self.critic2(obs_n, action) - y) ** 2).mean()
         self.critic_opt.zero_grad()
         critic_loss.backward()
+        clip_gradients(self.critic, self.cfg.grad_clip)
+        if self.critic2 is not None:
+            clip_gradients(self.critic2, self.cfg.grad_clip)
         self.critic_opt.step()
-        actor_loss = -self.critic(obs_n, self.actor(obs_n)).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        soft_update(self.actor_target, self.actor, self.cfg.tau)
-        soft_update(self.critic_target, self.critic, self.cfg.tau)
-        return {"critic_loss": critic_loss.item(), "actor_loss": actor_loss.item()}
+        self.num_updates += 1
+        out = {"critic_loss": critic_loss.item()}
+        if self.num_updates % self.cfg.policy_delay == 0:  # delayed policy and target updates (1: every step)
+            actor_loss = -self.critic(obs_n, self.actor(obs_n)).mean()
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            clip_gradients(self.actor, self.cfg.grad_clip)
+            self.actor_opt.step()
+            soft_update(self.actor_target, self.actor, self.cfg.tau)
+            soft_update(self.critic_target, self.critic, self.cfg.tau)
+            if self.critic2 is not None:
+                soft_update(self.critic2_target, self.critic2, self.cfg.tau)
+            out["actor_loss"] = actor_loss.item()
+        return out
+
+    def _parts(self) -> tuple[str, ...]:
+        twin = ("critic2", "critic2_target") if self.critic2 is not None else ()
+        return ("norm", "actor", "critic", "actor_target", "critic_target", *twin, "actor_opt", "critic_opt")
 
     def state_dict(self) -> dict:
-        return {
-            "norm": self.norm.state_dict(), "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-            "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
-            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-        }
+        return {**{key: getattr(self, key).state_dict() for key in self._parts()}, "num_updates": self.num_updates}
 
     def load_state_dict(self, state: dict) -> None:
-        for key in ("norm", "actor", "critic", "actor_target", "critic_target", "actor_opt", "critic_opt"):
+        for key in self._parts():
             getattr(self, key).load_state_dict(state[key])
+        self.num_updates = state.get("num_updates", 0)

@@ -88,7 +88,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     env = CDPRVectorEnv(tr.num_envs, config=tcfg, autoreset_mode="same_step",
                         anchors=nominal if tr.anchors == "fixed" else None)
     obs_dim, act_dim = env.single_observation_space.shape[0], env.single_action_space.shape[0]
-    agent = DDPG(obs_dim, act_dim, ag, device)
+    agent = DDPG(obs_dim, act_dim, ag, device, generator=gen)
     buffer = ReplayBuffer(min(ag.buffer_size, tr.total_steps), obs_dim, act_dim, device)
     noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
     steps, episodes, update_credit = 0, 0, 0.0

@@ -244,6 +244,15 @@ class Agent(Section):
     updates_per_step: Annotated[float, Field(gt=0)] = Field(
         4.0, description="Gradient steps per vector-env step (all robots at once)."
     )
+    twin_critics: bool = Field(False, description="TD3: two critics, target value from the smaller (DDPG: false).")
+    target_noise: NonNegative = Field(
+        0.0, description="TD3 target policy smoothing: std of the noise added to mu'(s') in the target, action units (0: off)."
+    )
+    target_noise_clip: NonNegative = Field(0.5, description="The target smoothing noise is clipped to +-this.")
+    policy_delay: Annotated[int, Field(ge=1)] = Field(
+        1, description="Actor and target networks are updated every policy_delay-th critic update (TD3: 2; DDPG: 1)."
+    )
+    grad_clip: NonNegative = Field(0.0, description="Max global gradient norm of the actor and of each critic (0: off).")
     normalize_observations: bool = True
     learning_starts: Annotated[int, Field(ge=0)] = Field(5000, description="Transitions collected before learning.")
 
