@@ -200,6 +200,22 @@ def test_shaped_reward_matches_formula(vec):
     np.testing.assert_allclose(reward, expected, rtol=1e-9, atol=1e-9)
 
 
+def test_shaped_reward_upper_band_and_smoothness_terms():
+    from cdpr_ti.envs.task import shaped_reward
+
+    cfg = load_config(preset="paper", overrides={"reward.shaped.band_margin_high": 40.0, "reward.shaped.smoothness": 3.0,
+                                                 "reward.shaped.orientation": 0.0, "reward.shaped.progress": 0.0})
+    # Band [10 + 5, 150 - 40] = [15, 110] N: rope 0 is 10 N over, rope 1 5 N under, the rest inside.
+    tension = np.array([[120.0, 10.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0]])
+    action, previous = np.full((1, 8), 0.5), np.zeros((1, 8))
+    previous[0, 0] = -0.5  # change of 1.0 on one rope, 0.5 on the other seven
+    r = shaped_reward(cfg, np.array([0.8]), np.array([0.8]), 0.8, np.zeros((1, 3)), tension, np.array([False]),
+                      action, previous)
+    band = (10.0 + 5.0) / 8 / 10.0  # mean violation over 8 ropes / band_scale
+    smooth = (1.0 + 7 * 0.25) / 8
+    np.testing.assert_allclose(r, [-5.0 * band - 3.0 * smooth], rtol=1e-12)
+
+
 # -- episode ends and autoreset --------------------------------------------------------------------
 
 

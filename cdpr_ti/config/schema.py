@@ -194,16 +194,22 @@ class ShapedReward(Section):
         - distance * dist_after / dist_initial
         - tension * mean_i(band violation of rope i) / band_scale
         - orientation * ||(alpha, beta, gamma)||^2
+        - smoothness * mean_i((a_i - a_prev_i)^2)
         - termination on the terminating step.
-    The band is [F_min + band_margin, F_max - band_margin].
+    The band is [F_min + band_margin, F_max - band_margin_high] (band_margin_high defaults to band_margin);
+    a is the normalized action of this step, a_prev the one before (0 after a reset).
     """
 
     progress: float = 2.0
     distance: float = 0.0
     tension: float = 5.0
-    band_margin: NonNegative = Field(5.0, description="N.")
+    band_margin: NonNegative = Field(5.0, description="Lower margin of the tension band above F_min, N.")
+    band_margin_high: NonNegative | None = Field(
+        None, description="Upper margin of the tension band below F_max, N (None: band_margin)."
+    )
     band_scale: Positive = Field(10.0, description="N.")
     orientation: float = 1.0
+    smoothness: float = Field(0.0, description="Weight of the penalty on the change of the normalized action.")
     termination: float = 20.0
 
 

@@ -39,18 +39,23 @@ def paper_reward(cfg: Config, position: np.ndarray, tension: np.ndarray) -> np.n
     )
 
 
-def shaped_reward(cfg: Config, dist_before, dist_after, dist_initial, euler, tension, terminated) -> np.ndarray:
+def shaped_reward(cfg: Config, dist_before, dist_after, dist_initial, euler, tension, terminated,
+                  action=None, previous_action=None) -> np.ndarray:
     """The default reward (see :class:`cdpr_ti.config.schema.ShapedReward`), per robot."""
     s, mech = cfg.reward.shaped, cfg.mechanism
-    lo, hi = mech.tension_min + s.band_margin, mech.tension_max - s.band_margin
+    high = s.band_margin if s.band_margin_high is None else s.band_margin_high
+    lo, hi = mech.tension_min + s.band_margin, mech.tension_max - high
     band = (np.maximum(lo - tension, 0.0) + np.maximum(tension - hi, 0.0)).mean(axis=1) / s.band_scale
-    return (
+    reward = (
         s.progress * (dist_before - dist_after) / cfg.environment.action_bound
         - s.distance * dist_after / np.maximum(dist_initial, 1e-9)
         - s.tension * band
         - s.orientation * (euler**2).sum(axis=1)
         - s.termination * terminated
     )
+    if s.smoothness and action is not None:
+        reward = reward - s.smoothness * ((action - previous_action) ** 2).mean(axis=1)
+    return reward
 
 
 class DriveTask:
@@ -128,7 +133,7 @@ class DriveTask:
         if frozen is not None:
             delta[frozen] = 0.0
         self.sim.step(delta)
-        self.last_action = action
+        previous_action, self.last_action = self.last_action, action
         self.steps += 1
         pose, tension, status = self.sim.pose, self.sim.tension, self.sim.status
         mech = self.cfg.mechanism
@@ -145,7 +150,8 @@ class DriveTask:
         if self.cfg.reward.kind == "paper":
             reward = paper_reward(self.cfg, pose[:, :3], tension)
         else:
-            reward = shaped_reward(self.cfg, self.dist, dist, self.dist_initial, pose[:, 3:], tension, terminated)
+            reward = shaped_reward(self.cfg, self.dist, dist, self.dist_initial, pose[:, 3:], tension, terminated,
+                                   action, previous_action)
         self.dist = dist
         self._push(self.frame(pose, tension), np.zeros(self.num_envs, dtype=bool))
         info = {
