@@ -200,11 +200,12 @@ def test_shaped_reward_matches_formula(vec):
     np.testing.assert_allclose(reward, expected, rtol=1e-9, atol=1e-9)
 
 
-def test_shaped_reward_upper_band_and_smoothness_terms():
+def test_shaped_reward_upper_band_smoothness_and_alive_terms():
     from cdpr_ti.envs.task import shaped_reward
 
     cfg = load_config(preset="paper", overrides={"reward.shaped.band_margin_high": 40.0, "reward.shaped.smoothness": 3.0,
-                                                 "reward.shaped.orientation": 0.0, "reward.shaped.progress": 0.0})
+                                                 "reward.shaped.orientation": 0.0, "reward.shaped.progress": 0.0,
+                                                 "reward.shaped.alive": 0.0})
     # Band [10 + 5, 150 - 40] = [15, 110] N: rope 0 is 10 N over, rope 1 5 N under, the rest inside.
     tension = np.array([[120.0, 10.0, 50.0, 50.0, 50.0, 50.0, 50.0, 50.0]])
     action, previous = np.full((1, 8), 0.5), np.zeros((1, 8))
@@ -214,6 +215,12 @@ def test_shaped_reward_upper_band_and_smoothness_terms():
     band = (10.0 + 5.0) / 8 / 10.0  # mean violation over 8 ropes / band_scale
     smooth = (1.0 + 7 * 0.25) / 8
     np.testing.assert_allclose(r, [-5.0 * band - 3.0 * smooth], rtol=1e-12)
+    alive = load_config(preset="paper", overrides={"reward.shaped.alive": 2.0, "reward.shaped.orientation": 0.0,
+                                                   "reward.shaped.progress": 0.0, "reward.shaped.tension": 0.0,
+                                                   "reward.shaped.termination": 7.0})
+    r = shaped_reward(alive, np.full(2, 0.8), np.full(2, 0.8), 0.8, np.zeros((2, 3)), tension.repeat(2, 0),
+                      np.array([False, True]))
+    np.testing.assert_allclose(r, [2.0, -7.0])  # bonus only while the episode goes on; the end costs the penalty
 
 
 # -- episode ends and autoreset --------------------------------------------------------------------

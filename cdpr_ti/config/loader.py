@@ -160,7 +160,8 @@ def to_toml(cfg: Config) -> str:
         return str(v)
 
     def emit(prefix: str, table: dict) -> None:
-        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+        # TOML has no null: an optional setting left at None is omitted (and reads back as its default, None).
+        scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and v is not None}
         if scalars:
             lines.append(f"[{prefix}]")
             lines.extend(f"{k} = {fmt(v)}" for k, v in scalars.items())

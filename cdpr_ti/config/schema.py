@@ -195,6 +195,7 @@ class ShapedReward(Section):
         - tension * mean_i(band violation of rope i) / band_scale
         - orientation * ||(alpha, beta, gamma)||^2
         - smoothness * mean_i((a_i - a_prev_i)^2)
+        + alive on every step that does not terminate
         - termination on the terminating step.
     The band is [F_min + band_margin, F_max - band_margin_high] (band_margin_high defaults to band_margin);
     a is the normalized action of this step, a_prev the one before (0 after a reset).
@@ -210,6 +211,10 @@ class ShapedReward(Section):
     band_scale: Positive = Field(10.0, description="N.")
     orientation: float = 1.0
     smoothness: float = Field(0.0, description="Weight of the penalty on the change of the normalized action.")
+    alive: float = Field(
+        0.0, description="Bonus per step that does not terminate (with discount gamma, termination then also costs "
+        "about alive / (1 - gamma) of future bonus)."
+    )
     termination: float = 20.0
 
 

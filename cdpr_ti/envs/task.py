@@ -51,6 +51,7 @@ def shaped_reward(cfg: Config, dist_before, dist_after, dist_initial, euler, ten
         - s.distance * dist_after / np.maximum(dist_initial, 1e-9)
         - s.tension * band
         - s.orientation * (euler**2).sum(axis=1)
+        + s.alive * ~np.asarray(terminated, dtype=bool)
         - s.termination * terminated
     )
     if s.smoothness and action is not None:
