@@ -212,7 +212,7 @@ class ShapedReward(Section):
     orientation: float = 1.0
     smoothness: float = Field(0.0, description="Weight of the penalty on the change of the normalized action.")
     alive: float = Field(
-        0.0, description="Bonus per step that does not terminate (with discount gamma, termination then also costs "
+        1.0, description="Bonus per step that does not terminate (with discount gamma, termination then also costs "
         "about alive / (1 - gamma) of future bonus)."
     )
     termination: float = 20.0
@@ -239,7 +239,7 @@ class Agent(Section):
     """DDPG hyper-parameters (paper Table 2 where it gives them)."""
 
     hidden: list[Annotated[int, Field(ge=1)]] = Field([256, 256], description="Hidden layer widths of actor and critic.")
-    actor_lr: Positive = Field(1.0e-3, description="ActorLearnRate.")
+    actor_lr: Positive = Field(3.0e-4, description="ActorLearnRate.")
     critic_lr: Positive = Field(1.0e-3, description="CriticLearnRate.")
     gamma: Annotated[float, Field(ge=0, le=1)] = Field(0.99, description="Discount factor (paper: 1).")
     tau: Annotated[float, Field(gt=0, le=1)] = Field(5.0e-3, description="Soft target update, TargetSmoothFactor (paper: 1e-3).")
@@ -255,13 +255,13 @@ class Agent(Section):
     updates_per_step: Annotated[float, Field(gt=0)] = Field(
         4.0, description="Gradient steps per vector-env step (all robots at once)."
     )
-    twin_critics: bool = Field(False, description="TD3: two critics, target value from the smaller (DDPG: false).")
+    twin_critics: bool = Field(True, description="TD3: two critics, target value from the smaller (DDPG: false).")
     target_noise: NonNegative = Field(
-        0.0, description="TD3 target policy smoothing: std of the noise added to mu'(s') in the target, action units (0: off)."
+        0.2, description="TD3 target policy smoothing: std of the noise added to mu'(s') in the target, action units (0: off)."
     )
     target_noise_clip: NonNegative = Field(0.5, description="The target smoothing noise is clipped to +-this.")
     policy_delay: Annotated[int, Field(ge=1)] = Field(
-        1, description="Actor and target networks are updated every policy_delay-th critic update (TD3: 2; DDPG: 1)."
+        2, description="Actor and target networks are updated every policy_delay-th critic update (TD3: 2; DDPG: 1)."
     )
     grad_clip: NonNegative = Field(0.0, description="Max global gradient norm of the actor and of each critic (0: off).")
     normalize_observations: bool = True
@@ -272,7 +272,7 @@ class Training(Section):
     """How `cdpr-ti train` runs."""
 
     num_envs: Annotated[int, Field(ge=1)] = Field(64, description="Robots simulated per step.")
-    total_steps: Annotated[int, Field(ge=1)] = Field(200_000, description="Environment transitions (robots x steps).")
+    total_steps: Annotated[int, Field(ge=1)] = Field(600_000, description="Environment transitions (robots x steps).")
     anchors: Literal["fixed", "per_episode"] = Field(
         "per_episode",
         description="'fixed': every robot uses the nominal anchors (the paper's method); 'per_episode': anchors "
@@ -282,7 +282,7 @@ class Training(Section):
         "drive", description="Termination while training: 'drive' (all constraints) or the paper's 'train' (F_max only)."
     )
     compensator: bool = Field(True, description="Run the tension compensator in the training loop too (paper: only when driving).")
-    eval_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between drive-quality evaluations.")
+    eval_every: Annotated[int, Field(ge=1)] = Field(25_000, description="Transitions between drive-quality evaluations.")
     checkpoint_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between checkpoints.")
     eval_robots: Annotated[int, Field(ge=1)] = Field(100, description="Robots in each drive-quality evaluation.")
     eval_seed: int = Field(12345, description="Seed of the evaluation robots (differs from training).")
