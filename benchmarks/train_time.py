@@ -68,7 +68,7 @@ def main() -> None:
     overrides = [*args.sets, f"environment.target={target}"]
     if args.total_steps:
         overrides.append(f"training.total_steps={args.total_steps}")
-    console = Console()
+    console = Console(width=160)
     base = args.out or Path(tempfile.mkdtemp(prefix="cdpr_train_time_"))
     console.print(f"torch threads: {torch.get_num_threads()}; run directories under {base}")
 
@@ -85,11 +85,13 @@ def main() -> None:
         best = default["best"]
         console.print(f"goal NOT reached in {default['wall_s']:.0f} s; best at {best['steps']:,} steps: {fmt_quality(best)}")
     console.print(f"best policy on 100 held-out robots (seed 999): {fmt_quality(default['held_out'])}")
-    reach_s = first["wall_s"] if first else default["wall_s"]
     console.print(f"paper: {PAPER_EPISODES} episodes in ~{PAPER_WALL_S / 60:.0f} min on a 6-thread i7-8700K; here "
-                  f"{default['episodes']:,} episodes in {default['wall_s'] / 60:.1f} min "
-                  f"({'to the goal' if first else 'whole run, goal not reached'}: {reach_s / 60:.1f} min, "
-                  f"~{PAPER_WALL_S / reach_s:.1f}x less wall time than the paper, different machines)")
+                  f"{default['episodes']:,} episodes ({tr.total_steps:,} transitions) in {default['wall_s'] / 60:.1f} min")
+    if first:
+        console.print(f"to the goal: {first['wall_s'] / 60:.1f} min, {PAPER_WALL_S / first['wall_s']:.1f}x less wall time "
+                      "than the paper's training (different machines: an order of magnitude, not a like-for-like ratio)")
+    else:
+        console.print("the goal was not reached, so there is no time-to-goal to set beside the paper's")
 
     if args.no_anchor_comparison:
         return

@@ -107,7 +107,8 @@ def test_twin_critic_target_takes_the_smaller_value():
     constant_output(agent.critic2_target, -4.0)
     y = agent.target_value(torch.tensor([1.0]), torch.zeros(1, 3), torch.tensor([0.0]))
     torch.testing.assert_close(y, torch.tensor([1.0 + 0.5 * -4.0]))
-    single = DDPG(3, 2, load_config(overrides={"agent.hidden": [8], "agent.gamma": 0.5}).agent, torch.device("cpu"))
+    plain = load_config(overrides={"agent.hidden": [8], "agent.gamma": 0.5, "agent.twin_critics": False})
+    single = DDPG(3, 2, plain.agent, torch.device("cpu"))
     assert single.critic2 is None
     constant_output(single.critic_target, 3.0)
     torch.testing.assert_close(single.target_value(torch.tensor([1.0]), torch.zeros(1, 3), torch.tensor([0.0])),
