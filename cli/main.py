@@ -179,6 +179,8 @@ def train(
                 fail([("--resume", str(e))])
             except FileExistsError as e:
                 fail([("--run-dir", str(e))])
+            except ValueError as e:
+                fail([("--resume", str(e))])
         summaries.append((folder, summary))
     table = Table(title="Drive quality (100 unknown robots, drive constraints, compensator)")
     for col in ("run", "valid points", "drives < 150", "directionality", "progress (m)", "wall (s)"):

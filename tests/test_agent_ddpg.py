@@ -180,3 +180,10 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
 def test_loading_a_missing_run_names_the_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="policy.pt"):
         Agent.load(tmp_path)
+
+
+def test_checkpoint_of_a_plain_ddpg_agent_is_refused_clearly_by_a_twin_critic_agent():
+    plain = DDPG(10, 8, load_config(overrides=["agent.twin_critics=false"]).agent, torch.device("cpu"))
+    twin = DDPG(10, 8, load_config().agent, torch.device("cpu"))
+    with pytest.raises(ValueError, match="agent.twin_critics"):
+        twin.load_state_dict(plain.state_dict())

@@ -256,6 +256,10 @@ class DDPG:
         return {**{key: getattr(self, key).state_dict() for key in self._parts()}, "num_updates": self.num_updates}
 
     def load_state_dict(self, state: dict) -> None:
+        missing = [key for key in self._parts() if key not in state]
+        if missing:
+            raise ValueError(f"the checkpoint has no {', '.join(missing)}: it was written with other agent settings "
+                             "(e.g. agent.twin_critics = false before TD3 became the default); set them in the run's config.toml")
         for key in self._parts():
             getattr(self, key).load_state_dict(state[key])
         self.num_updates = state.get("num_updates", 0)
