@@ -1,4 +1,4 @@
-"""Time to evaluate 100 robots x 4 agents and to write their Rerun recording, with in-process baselines.
+"""Time to evaluate 100 robots x 4 agents and to write their Rerun recording, with ratios against in-process baselines.
 
     python benchmarks/evaluate_time.py [RUN_DIR ...] [--robots 100]
 

@@ -180,6 +180,8 @@ def train(
             except FileExistsError as e:
                 fail([("--run-dir", str(e))])
             except ValueError as e:
+                if job_cfg is not None:
+                    raise
                 fail([("--resume", str(e))])
         summaries.append((folder, summary))
     table = Table(title="Drive quality (100 unknown robots, drive constraints, compensator)")
@@ -214,7 +216,7 @@ def evaluate(
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the metrics as JSON here.")] = None,
     rrd: Annotated[Optional[Path], typer.Option(help="Rerun recording (default: recordings/evaluate-<time>.rrd).")] = None,
     no_rrd: Annotated[bool, typer.Option("--no-rrd", help="Do not write a Rerun recording.")] = False,
-    trajectories: Annotated[Optional[Path], typer.Option(help="Raw drives, .npz (default: beside the recording).")] = None,
+    trajectories: Annotated[Optional[Path], typer.Option(help="Raw drives, .npz (default: beside the recording, none with --no-rrd).")] = None,
     png: Annotated[Optional[Path], typer.Option(help="Write a PNG summary here.")] = None,
 ):
     """Drive unknown robots with trained agents and model-based baselines; tables, JSON, .rrd, .npz, PNG."""
@@ -253,6 +255,17 @@ def evaluate(
             agents.append((label, Agent.load(run, which=cfg.evaluation.policy)))
         except FileNotFoundError as e:
             fail([("RUN_DIR", str(e))])
+        except ConfigError as e:
+            fail([(f"{run}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
+        except (RuntimeError, KeyError, ValueError) as e:
+            fail([("RUN_DIR", f"{run}: the policy does not load with its config.toml ({e})")])
+    if not agents and not cfg.evaluation.baselines:
+        fail([("RUN_DIR", "nothing to drive: give run directories of trained agents or drop --no-baselines")])
+    if rrd is not None and no_rrd:
+        fail([("--rrd", "--rrd and --no-rrd exclude each other")])
+    for option, path in (("--json", json_path), ("--rrd", rrd), ("--trajectories", trajectories), ("--png", png)):
+        if path is not None and (path.is_dir() or any(p.exists() and not p.is_dir() for p in path.parents)):
+            fail([(option, f"cannot write a file at {path} (it is a folder, or a folder above it is a file)")])
     try:
         for _, agent in agents:
             agent_config(cfg, agent)
@@ -261,10 +274,7 @@ def evaluate(
     with Progress(TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TextColumn("drivers {task.fields[info]}"),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True) as bar:
         task = bar.add_task("evaluate", total=None, info="")
-        try:
-            result = run_evaluation(cfg, agents, on_progress=lambda k, n, what: bar.update(task, completed=k, total=n, info=escape(what)))
-        except ValueError as e:
-            fail([("evaluation", str(e))])
+        result = run_evaluation(cfg, agents, on_progress=lambda k, n, what: bar.update(task, completed=k, total=n, info=escape(what)))
     _print_evaluation(result)
     stamp = _time.strftime("%Y%m%d-%H%M%S")
     written = []
@@ -275,8 +285,8 @@ def evaluate(
 
         rrd = rrd or Path("recordings") / f"evaluate-{stamp}.rrd"
         written.append(write_recording(result, rrd))
-    target = trajectories or (rrd.with_suffix(".npz") if not no_rrd else Path("recordings") / f"evaluate-{stamp}.npz")
-    written.append(save_trajectories(result, target))
+    if trajectories or not no_rrd:
+        written.append(save_trajectories(result, trajectories or rrd.with_suffix(".npz")))
     if png:
         from cdpr_ti.adapters.png_summary import write_png
 

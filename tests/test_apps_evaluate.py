@@ -129,6 +129,13 @@ def test_evaluate_drives_every_group_on_the_same_robots(small_evaluation):
     rotated = next(s for s in ev.sets if "rotated" in s.group)
     assert np.allclose(rotated.target, [0.8 * -math.sin(math.radians(30)), 0.8 * math.cos(math.radians(30)), 0.75])
     assert ev.groups["agent"]["valid_fraction"] == pytest.approx(ev.sets[0].metrics["valid_fraction"])
+    # The rotated robots drive the same drives turned by 30 deg: metrics taken in the robot's frame agree, the
+    # heading (world frame) turns.
+    plain, turned = ev.groups["agent"], ev.groups["agent, robots rotated 30 deg"]
+    for key in ("valid_fraction", "progress", "gamma_min", "gamma_max", "alpha_max", "cells", "evenness"):
+        assert turned[key] == pytest.approx(plain[key], abs=1e-6), key
+    turn = rotated.metrics["heading_deg"] - ev.sets[0].metrics["heading_deg"]
+    assert (turn - 30.0 + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-3)
 
 
 def test_trajectory_file_and_json_round_trip(small_evaluation, tmp_path):

@@ -275,3 +275,20 @@ def test_evaluate_reports_a_run_without_a_policy(tmp_path):
     (tmp_path / "config.toml").write_text(to_toml(load_config()))
     text = assert_clean_error(invoke("evaluate", str(tmp_path), "--no-rrd"))
     assert "no trained policy" in text
+
+
+def test_evaluate_with_nothing_to_drive_or_conflicting_outputs_is_refused(tmp_path):
+    assert "nothing to drive" in assert_clean_error(invoke("evaluate", "--no-baselines", "--no-rrd"))
+    assert "--rrd" in assert_clean_error(invoke("evaluate", "--rrd", str(tmp_path / "x.rrd"), "--no-rrd"))
+    text = assert_clean_error(invoke("evaluate", "--json", str(tmp_path), "--no-rrd"))
+    assert "--json" in text and not list(tmp_path.glob("*.tmp"))
+
+
+def test_evaluate_names_a_broken_run_config(tiny_run, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_run, broken)
+    (broken / "config.toml").write_text((broken / "config.toml").read_text().replace("[simulation]", "[simulation]\nsubstep = 3"))
+    text = assert_clean_error(invoke("evaluate", str(tiny_run), str(broken), "--no-rrd", "--no-baselines"))
+    assert "simulation.substep" in text

@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cdpr_ti.apps.evaluate import DriveSet, Evaluation  # noqa: E402
+from cdpr_ti.atomic import atomic_write_bytes  # noqa: E402
 
 COLORS = ["#e69f00", "#56b4e9", "#009e73", "#cc79a7", "#d55e00", "#0072b2", "#f0e442", "#787878"]
 
@@ -39,7 +40,8 @@ def write_png(evaluation: Evaluation, path: str | Path) -> Path:
     groups = list(evaluation.groups)
     by_group = {g: [s for s in evaluation.sets if s.group == g] for g in groups}
     main = groups[0]
-    second = next((g for g in groups if "rotated" in g), None) or next((g for g in groups if g.startswith("nominal")), None)
+    others = [g for g in groups if g != main]
+    second = next((g for g in others if "rotated" in g), None) or next((g for g in others if g.startswith("nominal")), None)
     fig, axes = plt.subplots(2, 2, figsize=(12, 11))
     g0 = evaluation.groups[main]
     _top_view(axes[0, 0], evaluation, by_group[main],
@@ -55,7 +57,7 @@ def write_png(evaluation: Evaluation, path: str | Path) -> Path:
     T = by_group[main][0].drives.max_steps
     bins = np.linspace(0, T, 21)
     ax.hist([s.drives.valid_steps for s in by_group[main]], bins=bins, label=[s.label for s in by_group[main]],
-            color=COLORS[: len(by_group[main])])
+            color=[COLORS[k % len(COLORS)] for k in range(len(by_group[main]))])
     ax.axvline(0.75 * T, color="0.4", ls="--", lw=1)
     ax.set_xlabel(f"valid points per drive (of {T})")
     ax.set_ylabel("drives")
@@ -84,9 +86,4 @@ def write_png(evaluation: Evaluation, path: str | Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(path)
-    return path
+    return atomic_write_bytes(path, buf.getvalue())

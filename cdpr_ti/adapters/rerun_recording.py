@@ -25,6 +25,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from cdpr_ti.apps.evaluate import DriveSet, Evaluation
+from cdpr_ti.atomic import temporary_beside
 from cdpr_ti.sim.geometry import euler_to_matrix
 
 SLACK, IN_RANGE, OVER = (66, 133, 244, 255), (52, 168, 83, 255), (234, 67, 53, 255)
@@ -150,7 +151,7 @@ def write_recording(evaluation: Evaluation, path: str | Path) -> Path:
     """Write the recording atomically (a temporary file renamed into place once complete) and return its path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = temporary_beside(path)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"evaluate-{path.stem}")
     rec.set_log_time_enabled(False)  # only the step and time timelines
     rec.set_log_tick_enabled(False)

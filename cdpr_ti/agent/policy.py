@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from cdpr_ti.agent.ddpg import Actor, Policy, RunningNorm
+from cdpr_ti.atomic import temporary_beside
 from cdpr_ti.config import Config, load_config
 
 POLICY_FILE = "policy.pt"
@@ -57,7 +58,7 @@ class Agent:
         """A TorchScript file loadable from C++/C# (libtorch) with no Python: forward(obs (B, obs_dim)) -> (B, act_dim)."""
         path = Path(path)
         scripted = torch.jit.script(self.policy)
-        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp = temporary_beside(path)
         scripted.save(str(tmp))
         tmp.replace(path)
         return path
@@ -66,6 +67,6 @@ class Agent:
 def atomic_torch_save(obj, path: Path) -> None:
     """torch.save to a temporary file in the same folder, then rename over ``path`` (never a half-written file)."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp = temporary_beside(path)
     torch.save(obj, tmp)
     tmp.replace(path)

@@ -72,6 +72,7 @@ def plan_rope_commands(cfg: Config, believed_anchors: np.ndarray, target, speed:
     flat_poses = poses_at(frac[:, solve_at].reshape(-1))
     L = rope_lengths(mech, np.repeat(believed, T + 1, 0), poses_at(frac.reshape(-1))).reshape(R, T + 1, n)
     rate = np.gradient(L, Ts, axis=1)  # dL/dt along the plan, m/s
+    rate[:, 0] = 0.0  # the robot starts at rest
     # Plan every rope above the compensator's set point when it runs, so that it only acts on model errors.
     # (raised gradually over the speed ramp, from the pretension's floor at Pos0).
     floor = np.full(len(solve_at), mech.tension_min + mech.pretension_margin)
@@ -105,6 +106,7 @@ class ModelBasedController:
             raise ValueError(
                 f"evaluation.baseline_speeds: {speed} m/step exceeds environment.action_bound = {cfg.environment.action_bound} m"
             )
+        # The tension and damping terms can add a little to ``speed``; a step beyond the action bound is clipped.
         commands = plan_rope_commands(cfg, believed_anchors, target, speed)
         self.actions = np.clip(commands / cfg.environment.action_bound, -1.0, 1.0)
 

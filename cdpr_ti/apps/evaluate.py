@@ -22,9 +22,10 @@ import numpy as np
 from cdpr_ti.agent.policy import Agent
 from cdpr_ti.apps.baselines import ModelBasedController
 from cdpr_ti.apps.drive_quality import Drives, drive, drive_config, evaluation_anchors, policy_controller, quality
+from cdpr_ti.atomic import atomic_write_bytes
 from cdpr_ti.config import Config, to_toml
 from cdpr_ti.config.loader import build_config
-from cdpr_ti.sim.geometry import rotation_z
+from cdpr_ti.sim.geometry import rotate_pose_z, rotation_z
 
 TRAJECTORY_FORMAT = 1
 SECTORS = 8  # azimuth sectors of the coverage evenness
@@ -57,21 +58,31 @@ class Evaluation:
 # -- metrics --------------------------------------------------------------------------------------
 
 
-def drive_metrics(drives: Drives, target, mechanism) -> dict:
+def in_robot_frame(drives: Drives, frame_yaw_deg: float) -> Drives:
+    """The drives with poses expressed in the robot's own frame (turned back by ``frame_yaw_deg`` about z)."""
+    if not frame_yaw_deg:
+        return drives
+    poses = rotate_pose_z(drives.poses, -math.radians(frame_yaw_deg))
+    return Drives(poses, drives.tensions, drives.rope_commands, drives.valid, drives.anchors)
+
+
+def drive_metrics(drives: Drives, target, mechanism, frame_yaw_deg: float = 0.0) -> dict:
     """The drive quality of :func:`quality` plus, for one driver on R robots:
 
     tension_min / tension_max (N) and in_range (fraction of all driven points, 1..T of every robot, with every
     tension in [F_min, F_max]) — over the whole horizon, also after a first violation; orientation ranges
-    (alpha/beta/gamma min and max, rad) over the valid points; rope_speed (mean over valid steps of the largest
-    rope change, m/step, compensator included); heading_deg (azimuth of the mean displacement, deg).
+    (alpha/beta/gamma min and max, rad) over the valid points, in the robot's frame; rope_speed (mean over valid
+    steps of the largest rope change, m/step, compensator included); heading_deg (world azimuth of the mean
+    displacement, deg).
     """
     q = quality(drives, target)
+    own = in_robot_frame(drives, frame_yaw_deg)
     steps = drives.valid_steps
     R, T = len(steps), drives.max_steps
     t = drives.tensions[:, 1:]
     in_range = ((t >= mechanism.tension_min) & (t <= mechanism.tension_max)).all(axis=2)
     prefix = np.arange(T + 1)[None, :] <= steps[:, None]  # (R, T + 1): start and valid points
-    angles = drives.poses[..., 3:][prefix]
+    angles = own.poses[..., 3:][prefix]
     rope_step = np.abs(np.diff(drives.rope_commands, axis=1)).max(axis=2)  # (R, T)
     moving = prefix[:, 1:]
     end = drives.positions[np.arange(R), steps]
@@ -122,7 +133,7 @@ def coverage(all_drives: list[Drives], mechanism, cell: float) -> dict:
 
 def group_metrics(sets: list[DriveSet], mechanism, cell: float) -> dict:
     """Metrics of a group: valid points, short drives and in_range pooled over its members; directionality and
-    progress averaged; tension and orientation extremes; coverage of all members together."""
+    progress averaged; tension and orientation extremes; coverage of all members together (in the robots' frame)."""
     planned = sum(len(s.drives.valid_steps) * s.drives.max_steps for s in sets)
     out = {
         "members": len(sets),
@@ -138,7 +149,7 @@ def group_metrics(sets: list[DriveSet], mechanism, cell: float) -> dict:
     for name in ("alpha", "beta", "gamma"):
         out[f"{name}_min"] = min(s.metrics[f"{name}_min"] for s in sets)
         out[f"{name}_max"] = max(s.metrics[f"{name}_max"] for s in sets)
-    out.update(coverage([s.drives for s in sets], mechanism, cell))
+    out.update(coverage([in_robot_frame(s.drives, s.frame_yaw_deg) for s in sets], mechanism, cell))
     return out
 
 
@@ -165,47 +176,47 @@ def evaluate(
     """Drive ``cfg.evaluation.robots`` seeded unknown robots with every agent (and the configured variants and
     baselines). ``agents``: (label, agent) pairs; with none, the baselines drive toward ``environment.target``."""
     ev = cfg.evaluation
+    if not agents and not ev.baselines:
+        raise ValueError("nothing to drive: give run directories of trained agents or keep the baselines on")
     start = time.perf_counter()
     anchors = evaluation_anchors(cfg, ev.robots, ev.seed)
     jobs: list[tuple[dict, Callable[[], Drives]]] = []
-
-    def add(meta: dict, run: Callable[[], Drives]) -> None:
-        jobs.append((meta, run))
-
+    targets: list[tuple[str, np.ndarray]] = []
     for label, agent in agents:
         acfg = agent_config(cfg, agent)
         target = np.asarray(acfg.environment.target, dtype=float)
+        targets.append((label, target))
         variants = [("agent", ev.compensator)]
         if ev.compare_compensator:
             variants.append(("agent, no compensator" if ev.compensator else "agent, compensator", not ev.compensator))
         for group, comp in variants:
-            add(dict(group=group, label=label, kind="agent", target=target, compensator=comp, frame_yaw_deg=0.0, speed=None),
-                lambda a=agent, c=drive_config(acfg, comp): drive(c, policy_controller(a.act), anchors))
+            jobs.append((dict(group=group, label=label, kind="agent", target=target, compensator=comp, frame_yaw_deg=0.0,
+                              speed=None),
+                         lambda a=agent, c=drive_config(acfg, comp): drive(c, policy_controller(a.act), anchors)))
         if ev.rotate_deg:
             yaw = math.radians(ev.rotate_deg)
             turned = anchors @ rotation_z(yaw).T
-            add(dict(group=f"agent, robots rotated {ev.rotate_deg:g} deg", label=label, kind="agent",
-                     target=target @ rotation_z(yaw).T, compensator=ev.compensator, frame_yaw_deg=ev.rotate_deg, speed=None),
-                lambda a=agent, c=drive_config(acfg, ev.compensator), w=turned, y=yaw: drive(c, policy_controller(a.act), w, frame_yaw=y))
-    targets = [(label, np.asarray(agent_config(cfg, a).environment.target, dtype=float)) for label, a in agents] or [
-        ("target", np.asarray(cfg.environment.target, dtype=float))
-    ]
+            jobs.append((dict(group=f"agent, robots rotated {ev.rotate_deg:g} deg", label=label, kind="agent",
+                              target=target @ rotation_z(yaw).T, compensator=ev.compensator, frame_yaw_deg=ev.rotate_deg,
+                              speed=None),
+                         lambda a=agent, c=drive_config(acfg, ev.compensator), w=turned, y=yaw:
+                         drive(c, policy_controller(a.act), w, frame_yaw=y)))
     if ev.baselines:
         dcfg = drive_config(cfg, ev.compensator)
         nominal = np.asarray(cfg.mechanism.anchors, dtype=float)[None]
         for speed in ev.baseline_speeds:
             for kind, believed in (("nominal", nominal), ("true", anchors)):
-                for label, target in targets:
-                    add(dict(group=f"{kind} model, {speed * 1e3:g} mm/step", label=label, kind=kind, target=target,
-                             compensator=ev.compensator, frame_yaw_deg=0.0, speed=speed),
-                        lambda b=believed, g=target, s=speed: drive(dcfg, ModelBasedController(dcfg, b, g, s), anchors))
+                for label, target in targets or [("target", np.asarray(cfg.environment.target, dtype=float))]:
+                    jobs.append((dict(group=f"{kind} model, {speed * 1e3:g} mm/step", label=label, kind=kind, target=target,
+                                      compensator=ev.compensator, frame_yaw_deg=0.0, speed=speed),
+                                 lambda b=believed, g=target, s=speed: drive(dcfg, ModelBasedController(dcfg, b, g, s), anchors)))
     sets: list[DriveSet] = []
     for k, (meta, run) in enumerate(jobs):
         if on_progress:
             on_progress(k, len(jobs), f"{meta['group']}: {meta['label']}")
         drives = run()
         s = DriveSet(drives=drives, **meta)
-        s.metrics = drive_metrics(drives, s.target, cfg.mechanism)
+        s.metrics = drive_metrics(drives, s.target, cfg.mechanism, s.frame_yaw_deg)
         sets.append(s)
     if on_progress:
         on_progress(len(jobs), len(jobs), "done")
@@ -236,17 +247,8 @@ def summary(evaluation: Evaluation) -> dict:
     }
 
 
-def _atomic_write(path: Path, data: bytes) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-    return path
-
-
 def save_json(evaluation: Evaluation, path: str | Path) -> Path:
-    return _atomic_write(Path(path), json.dumps(summary(evaluation), indent=2).encode())
+    return atomic_write_bytes(Path(path), json.dumps(summary(evaluation), indent=2).encode())
 
 
 def save_trajectories(evaluation: Evaluation, path: str | Path) -> Path:
@@ -266,7 +268,7 @@ def save_trajectories(evaluation: Evaluation, path: str | Path) -> Path:
                        f"{k}/anchors": d.anchors})
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    return _atomic_write(Path(path), buf.getvalue())
+    return atomic_write_bytes(Path(path), buf.getvalue())
 
 
 def load_trajectories(path: str | Path) -> tuple[Config, list[tuple[dict, Drives]]]:

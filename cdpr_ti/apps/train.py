@@ -20,6 +20,7 @@ import torch
 from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, ReplayBuffer
 from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
+from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.config import Config, load_config, make_config, to_toml
 from cdpr_ti.envs.vector import CDPRVectorEnv
 
@@ -36,12 +37,6 @@ class Progress:
     steps_per_second: float
     recent_return: float
     quality: dict | None
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def training_config(cfg: Config) -> Config:

@@ -309,7 +309,7 @@ class Evaluation(Section):
     coverage_cell: Positive = Field(0.1, description="Edge of the x-y cells counted by the coverage metric, m.")
     recorded_robots: Annotated[int, Field(ge=0)] = Field(
         20, description="Robots per driver with their own subtree in the Rerun recording (ropes, platform, tension and "
-        "pose plots; ~60 kB each); the trajectories of all robots are always recorded."
+        "pose plots; ~110 kB each); the trajectories of all robots are always recorded."
     )
 
 
@@ -331,4 +331,10 @@ class Config(Section):
         from cdpr_ti.sim.geometry import check_nominal_geometry
 
         check_nominal_geometry(self.mechanism)
+        fast = [v for v in self.evaluation.baseline_speeds if v > self.environment.action_bound]
+        if fast:
+            raise ValueError(
+                f"evaluation.baseline_speeds: {fast} m/step exceed environment.action_bound = "
+                f"{self.environment.action_bound} m (the largest rope change per step)"
+            )
         return self
