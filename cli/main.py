@@ -335,3 +335,51 @@ def _print_evaluation(result) -> None:
     out.print(f"{len(result.sets)} drivers x {ev.robots} robots in {result.seconds:.1f} s. valid: points before a drive's first "
               "violated constraint; heading: azimuth of the mean displacement; in range: all driven points, also after a "
               "violation; evenness: spread of the valid points over 8 directions around Pos0 (1 = even).")
+
+
+@app.command()
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="Run directory of a trained agent.")],
+    policy: Annotated[str, typer.Option("--policy", help="'best' or 'last' policy of the run.")] = "best",
+    format_: Annotated[str, typer.Option("--format", "-f", help="'onnx' (ONNX Runtime; C#: Microsoft.ML.OnnxRuntime) or 'torchscript' (libtorch).")] = "onnx",
+    output: Annotated[Optional[Path], typer.Option("--output", "-o", help="File to write (default: RUN_DIR/policy.onnx, best_policy.onnx, .ts for torchscript).")] = None,
+):
+    """Write a trained agent's policy as one file that runs without Python: raw observations -> rope commands."""
+    from cdpr_ti.agent import Agent
+    from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, ONNX_INPUT, ONNX_OUTPUT, POLICY_FILE
+
+    if policy not in ("best", "last"):
+        fail([("--policy", f"must be 'best' or 'last', got {policy!r}")])
+    if format_ not in ("onnx", "torchscript"):
+        fail([("--format", f"must be 'onnx' or 'torchscript', got {format_!r}")])
+    if not run_dir.is_dir():
+        fail([("RUN_DIR", f"no such folder: {run_dir}")])
+    if not (run_dir / CONFIG_FILE).is_file():
+        fail([("RUN_DIR", f"{run_dir} is not a cdpr-ti run directory (no {CONFIG_FILE}); train one with 'cdpr-ti train'")])
+    stem = Path(BEST_POLICY_FILE if policy == "best" else POLICY_FILE).stem
+    output = output or run_dir / f"{stem}.{'onnx' if format_ == 'onnx' else 'ts'}"
+    if output.is_dir() or any(p.exists() and not p.is_dir() for p in output.parents):
+        fail([("--output", f"cannot write a file at {output} (it is a folder, or a folder above it is a file)")])
+    try:
+        agent = Agent.load(run_dir, which=policy)
+    except FileNotFoundError as e:
+        hint = "; --policy last exports the latest one" if policy == "best" and (run_dir / POLICY_FILE).is_file() else ""
+        fail([("RUN_DIR", f"{e}{hint}")])
+    except ConfigError as e:
+        fail([(f"{run_dir}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
+    except (RuntimeError, KeyError, ValueError) as e:
+        fail([("RUN_DIR", f"{run_dir}: the policy does not load with its config.toml ({e})")])
+    if format_ == "onnx":
+        try:
+            path = agent.export_onnx(output)
+        except ImportError as e:
+            fail([("--format", str(e))])
+        names = (ONNX_INPUT, ONNX_OUTPUT)
+    else:
+        path = agent.export_torchscript(output)
+        names = ("forward(obs)", "returns")
+    out.print(f"wrote {escape(str(path))} ({'ONNX' if format_ == 'onnx' else 'TorchScript'}, {policy} policy)")
+    out.print(f"  input   {names[0]:<13} (batch, {agent.obs_dim}) float32")
+    out.print(f"  output  {names[1]:<13} (batch, {agent.act_dim}) float32 in [-1, 1], one command per rope")
+    if format_ == "onnx":
+        out.print("  metadata: obs_dim, act_dim, observation layout, action_bound, target, config")

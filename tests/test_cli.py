@@ -292,3 +292,87 @@ def test_evaluate_names_a_broken_run_config(tiny_run, tmp_path):
     (broken / "config.toml").write_text((broken / "config.toml").read_text().replace("[simulation]", "[simulation]\nsubstep = 3"))
     text = assert_clean_error(invoke("evaluate", str(tiny_run), str(broken), "--no-rrd", "--no-baselines"))
     assert "simulation.substep" in text
+
+
+# -- export ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def fixed_run(tmp_path_factory):
+    """A run directory without training: config.toml and a seeded policy saved as both 'last' and 'best'."""
+    from conftest import fixed_policy
+    from cdpr_ti.agent.policy import Agent
+
+    run = tmp_path_factory.mktemp("runs") / "fixed"
+    run.mkdir()
+    cfg = load_config()
+    (run / "config.toml").write_text(to_toml(cfg))
+    for seed, name in ((3, "policy.pt"), (4, "best_policy.pt")):
+        agent = fixed_policy(44, 8, seed=seed)
+        Agent.save_policy(agent.policy, 44, 8, [32], run / name)
+    return run
+
+
+def test_export_writes_onnx_of_the_best_policy_beside_the_run(fixed_run):
+    import numpy as np
+    import onnxruntime as ort
+
+    from cdpr_ti.agent.policy import Agent
+
+    result = runner.invoke(app, ["export", str(fixed_run)], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, all_output(result)
+    text = " ".join(result.stdout.split())
+    path = fixed_run / "best_policy.onnx"
+    assert f"wrote {path}" in text and "observations (batch, 44) float32" in text
+    assert "actions (batch, 8) float32 in [-1, 1]" in text
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    obs = np.random.default_rng(0).normal(size=(3, 44)).astype(np.float32)
+    np.testing.assert_allclose(session.run(["actions"], {"observations": obs})[0], Agent.load(fixed_run, "best").act(obs), atol=1e-5)
+    assert not list(fixed_run.glob("*.tmp"))
+
+
+def test_export_torchscript_of_the_last_policy_to_a_new_folder(fixed_run, tmp_path):
+    import torch
+
+    from cdpr_ti.agent.policy import Agent
+
+    target = tmp_path / "deploy" / "driver.ts"
+    result = invoke("export", str(fixed_run), "--policy", "last", "--format", "torchscript", "-o", str(target))
+    assert result.exit_code == 0, all_output(result)
+    assert "driver.ts" in result.stdout and "(batch, 44)" in " ".join(result.stdout.split())
+    obs = torch.randn(2, 44)
+    torch.testing.assert_close(torch.jit.load(str(target))(obs), torch.as_tensor(Agent.load(fixed_run, "last").act(obs.numpy())))
+
+
+def test_export_of_a_trained_run(tiny_run, tmp_path):
+    result = invoke("export", str(tiny_run), "-o", str(tmp_path / "p.onnx"))
+    assert result.exit_code == 0, all_output(result)
+    assert (tmp_path / "p.onnx").stat().st_size > 0
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["{missing}"], "no such folder"),
+        (["{empty}"], "not a cdpr-ti run directory"),
+        (["{no_policy}"], "no trained policy"),
+        (["{last_only}"], "no trained policy"),
+        (["{last_only}"], "--policy last exports the latest one"),
+        (["{run}", "--format", "tflite"], "--format"),
+        (["{run}", "--policy", "first"], "--policy"),
+        (["{run}", "-o", "{empty}"], "cannot write a file"),
+    ],
+)
+def test_export_reports_bad_input_clearly(fixed_run, tmp_path, args, message):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "no_policy").mkdir()
+    (tmp_path / "no_policy" / "config.toml").write_text(to_toml(load_config()))
+    last_only = tmp_path / "last_only"  # a run stopped before its first evaluation has no best policy yet
+    last_only.mkdir()
+    for name in ("config.toml", "policy.pt"):
+        (last_only / name).write_bytes((fixed_run / name).read_bytes())
+    names = {"missing": tmp_path / "missing", "empty": tmp_path / "empty", "no_policy": tmp_path / "no_policy",
+             "last_only": last_only, "run": fixed_run}
+    text = assert_clean_error(invoke("export", *[a.format(**names) for a in args]))
+    assert message in text
+    assert not list(fixed_run.glob("*.onnx.tmp"))
