@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from cdpr_ti import load_config
 from cdpr_ti.agent import Agent
-from cdpr_ti.apps.train import evaluate_policy, train
+from cdpr_ti.apps.train import evaluate_policy, score, train
 from cli.main import app
 
 TINY = [
@@ -53,6 +53,9 @@ def test_training_survives_sigkill_and_resumes(tmp_path):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["steps"] == summary["steps"]
     assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
+    # The best policy is the best over the whole run, the evaluations before the kill included.
+    best_score = max(max(score(r), score(r["averaged"])) for r in rows)
+    assert score(summary["best"]) == pytest.approx(best_score)
     for name in ("config.toml", "policy.pt", "critic.pt", "checkpoint.pt", "metrics.jsonl", "summary.json"):
         assert (run / name).is_file(), name
 
@@ -105,14 +108,18 @@ def test_a_small_training_beats_the_untrained_agent(tmp_path):
 
 
 def test_best_policy_is_kept_with_its_score(tmp_path):
-    from cdpr_ti.apps.train import score
-
     assert score({"valid_fraction": 0.5, "progress": 0.4}) == pytest.approx(0.2)
     assert score({"valid_fraction": 0.9, "progress": -0.1}) == 0.0
     cfg = load_config(overrides=TINY)
     summary = train(cfg, tmp_path / "run")
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    best_row = max(rows, key=score)
-    assert summary["best"]["steps"] == best_row["steps"]
-    assert score(summary["best"]) == pytest.approx(score(best_row))
-    Agent.load(tmp_path / "run", which="best")
+    # Each evaluation scores the latest actor and the averaged (target) actor; the best of all is kept.
+    candidates = [(score(r), r["steps"], "latest") for r in rows] + [(score(r["averaged"]), r["steps"], "averaged") for r in rows]
+    best_score, best_steps, best_actor = max(candidates, key=lambda c: c[0])
+    assert (summary["best"]["steps"], summary["best"]["actor"]) == (best_steps, best_actor)
+    assert score(summary["best"]) == pytest.approx(best_score)
+    # best_policy.pt drives exactly as well as its row says: re-evaluate it on the same robots.
+    cfg_run = load_config(path=tmp_path / "run" / "config.toml")
+    best = Agent.load(tmp_path / "run", which="best")
+    again = evaluate_policy(cfg_run, best.act, cfg_run.training.eval_robots, cfg_run.training.eval_seed)
+    assert score(again) == pytest.approx(best_score, abs=1e-9)

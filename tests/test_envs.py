@@ -400,6 +400,24 @@ def test_compensator_always_reels_in_slack_ropes(compensated):
     np.testing.assert_allclose(delta, expected, rtol=1e-6)
 
 
+def test_compensator_relief_pays_out_overloaded_ropes():
+    from cdpr_ti.envs.task import compensator_command
+
+    cfg = load_config(overrides={"compensator.set_point": 20.0, "compensator.gain": 1e-4, "compensator.max_step": 0.003,
+                                 "compensator.relief_point": 130.0})
+    tension = np.array([[5.0, 15.0, 20.0, 80.0, 130.0, 135.0, 150.0, 200.0]])
+    # Reel in 1e-4 m/N below 20 N (capped at 3 mm), nothing between 20 and 130 N, pay out 1e-4 m/N above 130 N.
+    expected = [[0.0015, 0.0005, 0.0, 0.0, 0.0, -0.0005, -0.002, -0.003]]
+    np.testing.assert_allclose(compensator_command(cfg, tension), expected, atol=1e-15)
+    off = load_config(overrides={"compensator.set_point": 20.0, "compensator.gain": 1e-4})
+    assert (compensator_command(off, tension)[0, 3:] == 0.0).all()  # the paper's compensator never pays out
+
+
+def test_relief_point_must_lie_above_the_set_point():
+    with pytest.raises(ValueError, match="compensator.relief_point"):
+        load_config(overrides={"compensator.set_point": 40.0, "compensator.relief_point": 30.0})
+
+
 def test_compensator_off_leaves_commands_alone(history):
     history.reset(seed=0)
     before = history.unwrapped.sim.tension

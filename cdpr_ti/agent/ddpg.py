@@ -207,6 +207,10 @@ class DDPG:
     def policy(self) -> Policy:
         return Policy(self.norm, self.actor)
 
+    def target_policy(self) -> Policy:
+        """The target actor (a Polyak average of past actors) as a policy."""
+        return Policy(self.norm, self.actor_target)
+
     @torch.no_grad()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(self.norm(obs.to(self.device, torch.float32)))

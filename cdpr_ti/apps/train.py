@@ -1,9 +1,9 @@
 """``cdpr-ti train``: DDPG against the native vector environment, with checkpoints, resume and metrics.
 
 Run directory: config.toml (resolved), policy.pt (latest actor + normalizer, for ``Agent.load``),
-best_policy.pt (the policy with the best evaluation score so far), critic.pt, checkpoint.pt
-(everything needed to resume), metrics.jsonl (one row per evaluation), summary.json (final and
-best drive quality). Every file is written atomically.
+best_policy.pt (the best-scoring policy of all evaluations: the latest actor or the averaged target actor),
+critic.pt, checkpoint.pt (everything needed to resume), metrics.jsonl (one row per evaluation), summary.json
+(final and best drive quality). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -90,6 +90,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
     steps, episodes, update_credit = 0, 0, 0.0
     returns: list[float] = []
+    best = None  # {"steps", "actor", quality...} of best_policy.pt
     if resume:
         ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
         agent.load_state_dict(ckpt["agent"])
@@ -106,7 +107,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     episode_return = np.zeros(tr.num_envs)
     next_eval = (steps // tr.eval_every + 1) * tr.eval_every
     next_ckpt = (steps // tr.checkpoint_every + 1) * tr.checkpoint_every
-    latest_quality, best = None, None
+    latest_quality = None
     metrics = (run_dir / "metrics.jsonl").open("a")
     start, start_steps = time.perf_counter(), steps
 
@@ -142,14 +143,19 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                 agent.update(*buffer.sample(ag.batch_size, gen))
                 update_credit -= 1.0
         if steps >= next_eval or steps >= tr.total_steps:
-            policy = agent.policy()
-            latest_quality = evaluate_policy(cfg, lambda o: policy(torch.as_tensor(o)).detach().numpy(),
-                                             tr.eval_robots, tr.eval_seed)
+            # Two candidates: the latest actor, and the target actor (a Polyak average of recent actors: steadier).
+            candidates = {"latest": agent.policy(), "averaged": agent.target_policy()}
+            with torch.no_grad():
+                scored = {name: evaluate_policy(cfg, lambda o, p=p: p(torch.as_tensor(o)).numpy(), tr.eval_robots,
+                                                tr.eval_seed) for name, p in candidates.items()}
+            latest_quality = scored["latest"]
             row = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start,
-                   "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality}
-            if best is None or score(latest_quality) > score(best):
-                best = {"steps": steps, **latest_quality}
-                Agent.save_policy(policy, obs_dim, act_dim, ag.hidden, run_dir / BEST_POLICY_FILE)
+                   "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,
+                   "averaged": scored["averaged"]}
+            for name, q in scored.items():
+                if best is None or score(q) > score(best):
+                    best = {"steps": steps, "actor": name, **q}
+                    Agent.save_policy(candidates[name], obs_dim, act_dim, ag.hidden, run_dir / BEST_POLICY_FILE)
             metrics.write(json.dumps(row) + "\n")
             metrics.flush()
             next_eval += tr.eval_every

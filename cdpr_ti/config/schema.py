@@ -225,7 +225,8 @@ class Reward(Section):
 
 
 class Compensator(Section):
-    """Proportional tension compensator (Section 3.3): reels in k_p (F_spec - F) where F < F_spec."""
+    """Proportional tension compensator (Section 3.3): reels in k_p (F_spec - F) where F < F_spec; optionally
+    also pays out k_p (F - F_relief) where F > F_relief."""
 
     mode: Literal["off", "drive", "always"] = Field(
         "drive", description="Applied when termination is 'drive' (paper), always, or never."
@@ -233,6 +234,17 @@ class Compensator(Section):
     set_point: NonNegative = Field(20.0, description="F_spec, N. Keep it above F_min so it acts before a drive ends.")
     gain: NonNegative = Field(1.0e-4, description="k_p, m of rope reeled in per N of deficit per control step.")
     max_step: Positive = Field(0.003, description="Limit on the compensator's command per control step, m.")
+    relief_point: NonNegative | None = Field(
+        None, description="Beyond the paper: above this tension, N, the rope is paid out gain * (F - relief_point) "
+        "per step (limited by max_step). None: off (the paper's one-sided compensator)."
+    )
+
+    @model_validator(mode="after")
+    def _relief_above_set_point(self):
+        if self.relief_point is not None and self.relief_point <= self.set_point:
+            raise ValueError(f"compensator.relief_point must be above compensator.set_point ({self.set_point:g} N), "
+                             f"got {self.relief_point:g} N")
+        return self
 
 
 class Agent(Section):

@@ -15,10 +15,13 @@ from cdpr_ti.sim.model import RUNNING
 
 
 def compensator_command(cfg: Config, tension: np.ndarray) -> np.ndarray:
-    """Section 3.3: rope reeled in (m) per control step, gain * (F_spec - F) where F < F_spec, else 0. (N, n)."""
+    """Section 3.3: rope reeled in (m) per control step, gain * (F_spec - F) where F < F_spec; with a relief point,
+    paid out gain * (F - F_relief) where F > F_relief; each limited to max_step. tension (N, n) N -> (N, n) m."""
     comp = cfg.compensator
-    deficit = np.maximum(comp.set_point - tension, 0.0)
-    return np.minimum(comp.gain * deficit, comp.max_step)
+    command = np.minimum(comp.gain * np.maximum(comp.set_point - tension, 0.0), comp.max_step)
+    if comp.relief_point is not None:
+        command = command - np.minimum(comp.gain * np.maximum(tension - comp.relief_point, 0.0), comp.max_step)
+    return command
 
 
 def compensator_active(cfg: Config) -> bool:
