@@ -4,8 +4,8 @@
 
 Trains one agent with the default configuration (plus any --set) and reads its evaluation rows
 (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator):
-the first row that meets the goal (valid points >= 98%, directionality >= 0.9, progress >= 0.5 m)
-gives the time and steps to reach it; if none does, the best row is reported. The best policy is
+the first row whose latest or averaged actor meets the goal (valid points >= 98%, directionality
+>= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best policy is
 then checked on 100 held-out robots (seed 999). Then, unless --no-anchor-comparison, the same
 budget (steps) is trained with the other ``training.anchors`` setting (fixed nominal anchors, the
 paper's method, vs anchors redrawn per episode) and both are reported side by side, with the ratio
@@ -36,8 +36,13 @@ GOAL = {"valid_fraction": 0.98, "directionality": 0.9, "progress": 0.5}
 PAPER_EPISODES, PAPER_WALL_S = 800, 30 * 60
 
 
-def meets_goal(row: dict) -> bool:
-    return all(row[key] >= value for key, value in GOAL.items())
+def meets_goal(quality: dict) -> bool:
+    return all(quality[key] >= value for key, value in GOAL.items())
+
+
+def goal_quality(row: dict) -> dict | None:
+    """The quality of the row's latest or averaged actor that meets the goal (None if neither does)."""
+    return next((q for q in (row, row.get("averaged")) if q and meets_goal(q)), None)
 
 
 def run_one(overrides: list[str], run_dir: Path) -> dict:
@@ -46,7 +51,7 @@ def run_one(overrides: list[str], run_dir: Path) -> dict:
     summary = train(cfg, run_dir)
     wall = time.perf_counter() - start
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
-    first = next((r for r in rows if meets_goal(r)), None)
+    first = next(({**r, **goal_quality(r)} for r in rows if goal_quality(r)), None)
     held_out = evaluate_policy(cfg, Agent.load(run_dir, which="best").act, 100, 999)
     return {"cfg": cfg, "wall_s": wall, "summary": summary, "first_goal": first, "best": summary["best"],
             "held_out": held_out, "episodes": summary["episodes"]}

@@ -184,7 +184,9 @@ def train(
                     raise
                 fail([("--resume", str(e))])
         summaries.append((folder, summary))
-    table = Table(title="Drive quality (100 unknown robots, drive constraints, compensator)")
+    robots = sorted({(c.training.eval_robots if c else None) for c, _ in jobs} - {None})
+    title = f"{', '.join(map(str, robots))} unknown robots" if robots else "unknown robots"
+    table = Table(title=f"Drive quality ({title}, drive constraints, compensator; best: latest or averaged actor)")
     for col in ("run", "valid points", "drives < 150", "directionality", "progress (m)", "wall (s)"):
         table.add_column(col, justify="right")
     for folder, s in summaries:
@@ -192,7 +194,7 @@ def train(
                       f"{s.get('directionality', float('nan')):.2f}", f"{s.get('progress', float('nan')):.3f}", f"{s['wall_s']:.0f}")
         if s.get("best"):
             b = s["best"]
-            table.add_row(f"  best @ {b['steps']:,}", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
+            table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
                           f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
     out.print(table)
 

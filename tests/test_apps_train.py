@@ -54,8 +54,9 @@ def test_training_survives_sigkill_and_resumes(tmp_path):
     assert rows[-1]["steps"] == summary["steps"]
     assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
     # The best policy is the best over the whole run, the evaluations before the kill included.
-    best_score = max(max(score(r), score(r["averaged"])) for r in rows)
-    assert score(summary["best"]) == pytest.approx(best_score)
+    floor = load_config(path=run / "config.toml").training.best_valid_floor
+    best_score = max(max(score(r, floor), score(r["averaged"], floor)) for r in rows)
+    assert score(summary["best"], floor) == pytest.approx(best_score)
     for name in ("config.toml", "policy.pt", "critic.pt", "checkpoint.pt", "metrics.jsonl", "summary.json"):
         assert (run / name).is_file(), name
 
@@ -108,18 +109,20 @@ def test_a_small_training_beats_the_untrained_agent(tmp_path):
 
 
 def test_best_policy_is_kept_with_its_score(tmp_path):
-    assert score({"valid_fraction": 0.5, "progress": 0.4}) == pytest.approx(0.2)
-    assert score({"valid_fraction": 0.9, "progress": -0.1}) == 0.0
-    cfg = load_config(overrides=TINY)
+    assert score({"valid_fraction": 0.5, "progress": 0.4}) == (True, pytest.approx(0.2))
+    assert score({"valid_fraction": 0.9, "progress": -0.1}) == (True, 0.0)
+    # With a floor of 98% valid points, a policy above it beats one below it that moves farther.
+    safe, fast = {"valid_fraction": 0.985, "progress": 0.40}, {"valid_fraction": 0.97, "progress": 0.50}
+    assert score(safe, 0.98) > score(fast, 0.98) and score(safe) < score(fast)
+    cfg = load_config(overrides=[*TINY, "training.best_valid_floor=0.6"])
     summary = train(cfg, tmp_path / "run")
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    # Each evaluation scores the latest actor and the averaged (target) actor; the best of all is kept.
-    candidates = [(score(r), r["steps"], "latest") for r in rows] + [(score(r["averaged"]), r["steps"], "averaged") for r in rows]
+    # Each evaluation scores the latest actor, then the averaged (target) actor; the first best of all is kept.
+    candidates = [(score(q, 0.6), r["steps"], name) for r in rows for name, q in (("latest", r), ("averaged", r["averaged"]))]
     best_score, best_steps, best_actor = max(candidates, key=lambda c: c[0])
     assert (summary["best"]["steps"], summary["best"]["actor"]) == (best_steps, best_actor)
-    assert score(summary["best"]) == pytest.approx(best_score)
+    assert score(summary["best"], 0.6) == pytest.approx(best_score)
     # best_policy.pt drives exactly as well as its row says: re-evaluate it on the same robots.
-    cfg_run = load_config(path=tmp_path / "run" / "config.toml")
     best = Agent.load(tmp_path / "run", which="best")
-    again = evaluate_policy(cfg_run, best.act, cfg_run.training.eval_robots, cfg_run.training.eval_seed)
-    assert score(again) == pytest.approx(best_score, abs=1e-9)
+    again = evaluate_policy(cfg, best.act, cfg.training.eval_robots, cfg.training.eval_seed)
+    assert score(again, 0.6) == pytest.approx(best_score, abs=1e-9)

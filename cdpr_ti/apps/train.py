@@ -51,9 +51,10 @@ def training_config(cfg: Config) -> Config:
     })
 
 
-def score(q: dict) -> float:
-    """One number to pick the best policy: valid fraction times progress toward the target (m)."""
-    return q["valid_fraction"] * max(q["progress"], 0.0)
+def score(q: dict, valid_floor: float = 0.0) -> tuple[bool, float]:
+    """Rank of a policy's drive quality (higher is better): policies with at least ``valid_floor`` of their
+    points valid come first; within each side, valid fraction times progress toward the target (m)."""
+    return q["valid_fraction"] >= valid_floor, q["valid_fraction"] * max(q["progress"], 0.0)
 
 
 def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
@@ -153,7 +154,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,
                    "averaged": scored["averaged"]}
             for name, q in scored.items():
-                if best is None or score(q) > score(best):
+                if best is None or score(q, tr.best_valid_floor) > score(best, tr.best_valid_floor):
                     best = {"steps": steps, "actor": name, **q}
                     Agent.save_policy(candidates[name], obs_dim, act_dim, ag.hidden, run_dir / BEST_POLICY_FILE)
             metrics.write(json.dumps(row) + "\n")

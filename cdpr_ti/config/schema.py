@@ -284,7 +284,7 @@ class Training(Section):
     """How `cdpr-ti train` runs."""
 
     num_envs: Annotated[int, Field(ge=1)] = Field(64, description="Robots simulated per step.")
-    total_steps: Annotated[int, Field(ge=1)] = Field(600_000, description="Environment transitions (robots x steps).")
+    total_steps: Annotated[int, Field(ge=1)] = Field(1_000_000, description="Environment transitions (robots x steps).")
     anchors: Literal["fixed", "per_episode"] = Field(
         "per_episode",
         description="'fixed': every robot uses the nominal anchors (the paper's method); 'per_episode': anchors "
@@ -296,7 +296,11 @@ class Training(Section):
     compensator: bool = Field(True, description="Run the tension compensator in the training loop too (paper: only when driving).")
     eval_every: Annotated[int, Field(ge=1)] = Field(25_000, description="Transitions between drive-quality evaluations.")
     checkpoint_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between checkpoints.")
-    eval_robots: Annotated[int, Field(ge=1)] = Field(100, description="Robots in each drive-quality evaluation.")
+    eval_robots: Annotated[int, Field(ge=1)] = Field(300, description="Robots in each drive-quality evaluation.")
+    best_valid_floor: Annotated[float, Field(ge=0, le=1)] = Field(
+        0.98, description="best_policy.pt: policies with at least this fraction of valid points rank first, then by "
+        "valid fraction x progress."
+    )
     eval_seed: int = Field(12345, description="Seed of the evaluation robots (differs from training).")
     seed: int = Field(0, description="Seed of networks, noise and training robots.")
     device: Literal["cpu", "cuda", "auto"] = Field("auto", description="Torch device; 'auto' follows simulation.arch.")
