@@ -147,8 +147,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             # Two candidates: the latest actor, and the target actor (a Polyak average of recent actors: steadier).
             candidates = {"latest": agent.policy(), "averaged": agent.target_policy()}
             with torch.no_grad():
-                scored = {name: evaluate_policy(cfg, lambda o, p=p: p(torch.as_tensor(o)).numpy(), tr.eval_robots,
-                                                tr.eval_seed) for name, p in candidates.items()}
+                scored = {name: evaluate_policy(cfg, lambda o, p=p: p(torch.as_tensor(o, device=device)).cpu().numpy(),
+                                                tr.eval_robots, tr.eval_seed) for name, p in candidates.items()}
             latest_quality = scored["latest"]
             row = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start,
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,
