@@ -31,6 +31,27 @@ def fail(problems: list[tuple[str, str]], code: int = 2):
     raise typer.Exit(code)
 
 
+def load_agent(run: Path, which: str, missing_hint: str = ""):
+    """``Agent.load(run, which)``, or exit with a message naming RUN_DIR or the config field that does not fit."""
+    from cdpr_ti.agent import Agent
+    from cdpr_ti.agent.policy import CONFIG_FILE
+
+    try:
+        return Agent.load(run, which=which)
+    except FileNotFoundError as e:
+        fail([("RUN_DIR", f"{e}{missing_hint}")])
+    except ConfigError as e:
+        fail([(f"{run}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
+    except (RuntimeError, KeyError, ValueError) as e:
+        fail([("RUN_DIR", f"{run}: the policy does not load with its config.toml ({e})")])
+
+
+def check_output_path(option: str, path: Path | None) -> None:
+    """Exit with a message naming ``option`` when a file cannot be written at ``path``."""
+    if path is not None and (path.is_dir() or any(p.exists() and not p.is_dir() for p in path.parents)):
+        fail([(option, f"cannot write a file at {path} (it is a folder, or a folder above it is a file)")])
+
+
 def resolve(preset: str | None, config: Path | None, overrides: list[str] | None) -> Config:
     try:
         return load_config(preset=preset, path=config, overrides=overrides or [])
@@ -224,7 +245,6 @@ def evaluate(
     """Drive unknown robots with trained agents and model-based baselines; tables, JSON, .rrd, .npz, PNG."""
     import time as _time
 
-    from cdpr_ti.agent import Agent
     from cdpr_ti.agent.policy import CONFIG_FILE
     from cdpr_ti.apps.evaluate import agent_config, evaluate as run_evaluation, save_json, save_trajectories
 
@@ -253,21 +273,13 @@ def evaluate(
         labels = [str(run) for run in runs]
     agents = []
     for label, run in zip(labels, runs):
-        try:
-            agents.append((label, Agent.load(run, which=cfg.evaluation.policy)))
-        except FileNotFoundError as e:
-            fail([("RUN_DIR", str(e))])
-        except ConfigError as e:
-            fail([(f"{run}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
-        except (RuntimeError, KeyError, ValueError) as e:
-            fail([("RUN_DIR", f"{run}: the policy does not load with its config.toml ({e})")])
+        agents.append((label, load_agent(run, cfg.evaluation.policy)))
     if not agents and not cfg.evaluation.baselines:
         fail([("RUN_DIR", "nothing to drive: give run directories of trained agents or drop --no-baselines")])
     if rrd is not None and no_rrd:
         fail([("--rrd", "--rrd and --no-rrd exclude each other")])
     for option, path in (("--json", json_path), ("--rrd", rrd), ("--trajectories", trajectories), ("--png", png)):
-        if path is not None and (path.is_dir() or any(p.exists() and not p.is_dir() for p in path.parents)):
-            fail([(option, f"cannot write a file at {path} (it is a folder, or a folder above it is a file)")])
+        check_output_path(option, path)
     try:
         for _, agent in agents:
             agent_config(cfg, agent)
@@ -347,7 +359,6 @@ def export(
     output: Annotated[Optional[Path], typer.Option("--output", "-o", help="File to write (default: RUN_DIR/policy.onnx, best_policy.onnx, .ts for torchscript).")] = None,
 ):
     """Write a trained agent's policy as one file that runs without Python: raw observations -> rope commands."""
-    from cdpr_ti.agent import Agent
     from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, ONNX_INPUT, ONNX_OUTPUT, POLICY_FILE
 
     if policy not in ("best", "last"):
@@ -360,17 +371,9 @@ def export(
         fail([("RUN_DIR", f"{run_dir} is not a cdpr-ti run directory (no {CONFIG_FILE}); train one with 'cdpr-ti train'")])
     stem = Path(BEST_POLICY_FILE if policy == "best" else POLICY_FILE).stem
     output = output or run_dir / f"{stem}.{'onnx' if format_ == 'onnx' else 'ts'}"
-    if output.is_dir() or any(p.exists() and not p.is_dir() for p in output.parents):
-        fail([("--output", f"cannot write a file at {output} (it is a folder, or a folder above it is a file)")])
-    try:
-        agent = Agent.load(run_dir, which=policy)
-    except FileNotFoundError as e:
-        hint = "; --policy last exports the latest one" if policy == "best" and (run_dir / POLICY_FILE).is_file() else ""
-        fail([("RUN_DIR", f"{e}{hint}")])
-    except ConfigError as e:
-        fail([(f"{run_dir}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
-    except (RuntimeError, KeyError, ValueError) as e:
-        fail([("RUN_DIR", f"{run_dir}: the policy does not load with its config.toml ({e})")])
+    check_output_path("--output", output)
+    hint = "; --policy last exports the latest one" if policy == "best" and (run_dir / POLICY_FILE).is_file() else ""
+    agent = load_agent(run_dir, policy, hint)
     if format_ == "onnx":
         try:
             path = agent.export_onnx(output)
