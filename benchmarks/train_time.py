@@ -4,7 +4,7 @@
 
 Trains one agent with the default configuration (plus any --set) and reads its evaluation rows
 (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator):
-the first row whose latest or averaged actor meets the goal (valid points >= 98%, directionality
+the first row whose latest, averaged or slow-averaged actor meets the goal (valid points >= 98%, directionality
 >= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best policy is
 then checked on 100 held-out robots (seed 999). Then, unless --no-anchor-comparison, the same
 budget (steps) is trained with the other ``training.anchors`` setting (fixed nominal anchors, the
@@ -41,8 +41,8 @@ def meets_goal(quality: dict) -> bool:
 
 
 def goal_quality(row: dict) -> dict | None:
-    """The quality of the row's latest or averaged actor that meets the goal (None if neither does)."""
-    return next((q for q in (row, row.get("averaged")) if q and meets_goal(q)), None)
+    """The quality of the row's latest, averaged or slow-averaged actor that meets the goal (None if none does)."""
+    return next((q for q in (row, row.get("averaged"), row.get("slow_averaged")) if q and meets_goal(q)), None)
 
 
 def run_one(overrides: list[str], run_dir: Path) -> dict:

@@ -207,7 +207,7 @@ def train(
         summaries.append((folder, summary))
     robots = sorted({(c.training.eval_robots if c else None) for c, _ in jobs} - {None})
     title = f"{', '.join(map(str, robots))} unknown robots" if robots else "unknown robots"
-    table = Table(title=f"Drive quality ({title}, drive constraints, compensator; best: latest or averaged actor)")
+    table = Table(title=f"Drive quality ({title}, drive constraints, compensator; best: latest, averaged or slow-averaged actor)")
     for col in ("run", "valid points", "drives < 150", "directionality", "progress (m)", "wall (s)"):
         table.add_column(col, justify="right")
     for folder, s in summaries:

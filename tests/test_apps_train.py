@@ -17,6 +17,7 @@ from cdpr_ti.agent import Agent
 from cdpr_ti.apps.train import evaluate_policy, score, train
 from cli.main import app
 
+CANDIDATES = ("latest", "averaged", "slow_averaged")  # the row itself holds the latest actor's quality
 TINY = [
     "training.total_steps=6400", "training.num_envs=32", "training.checkpoint_every=1600", "training.eval_every=3200",
     "training.eval_robots=8", "agent.learning_starts=1000", "agent.hidden=[32, 32]", "agent.batch_size=64",
@@ -55,7 +56,7 @@ def test_training_survives_sigkill_and_resumes(tmp_path):
     assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
     # The best policy is the best over the whole run, the evaluations before the kill included.
     floor = load_config(path=run / "config.toml").training.best_valid_floor
-    best_score = max(max(score(r, floor), score(r["averaged"], floor)) for r in rows)
+    best_score = max(score(r.get(name, r), floor) for r in rows for name in CANDIDATES)
     assert score(summary["best"], floor) == pytest.approx(best_score)
     for name in ("config.toml", "policy.pt", "critic.pt", "checkpoint.pt", "metrics.jsonl", "summary.json"):
         assert (run / name).is_file(), name
@@ -117,8 +118,9 @@ def test_best_policy_is_kept_with_its_score(tmp_path):
     cfg = load_config(overrides=[*TINY, "training.best_valid_floor=0.6"])
     summary = train(cfg, tmp_path / "run")
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
-    # Each evaluation scores the latest actor, then the averaged (target) actor; the first best of all is kept.
-    candidates = [(score(q, 0.6), r["steps"], name) for r in rows for name, q in (("latest", r), ("averaged", r["averaged"]))]
+    # Each evaluation scores the latest actor, the averaged (target) actor and the slow average, in that order;
+    # the first best of all is kept.
+    candidates = [(score(r.get(name, r), 0.6), r["steps"], name) for r in rows for name in CANDIDATES]
     best_score, best_steps, best_actor = max(candidates, key=lambda c: c[0])
     assert (summary["best"]["steps"], summary["best"]["actor"]) == (best_steps, best_actor)
     assert score(summary["best"], 0.6) == pytest.approx(best_score)
@@ -126,3 +128,21 @@ def test_best_policy_is_kept_with_its_score(tmp_path):
     best = Agent.load(tmp_path / "run", which="best")
     again = evaluate_policy(cfg, best.act, cfg.training.eval_robots, cfg.training.eval_seed)
     assert score(again, 0.6) == pytest.approx(best_score, abs=1e-9)
+
+
+def test_training_is_deterministic_and_the_slow_average_follows_its_rate(tmp_path):
+    """Same seed and config: identical rows. The slow average never feeds the updates, so its rate changes
+    nothing else; at rate 1 it is a copy of the latest actor, so it scores exactly as the latest one."""
+    def rows(name, *overrides):
+        train(load_config(overrides=[*TINY, *overrides]), tmp_path / name)
+        return [{k: v for k, v in json.loads(line).items() if k != "wall_s"}
+                for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
+
+    first, again = rows("a"), rows("b")
+    assert first == again
+    copy_rows = rows("c", "training.slow_average_tau=1.0")
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "slow_averaged"} for r in rs]
+    assert strip(copy_rows) == strip(first)
+    assert all(r["slow_averaged"] == {k: r[k] for k in r["slow_averaged"]} for r in copy_rows)
+    assert any(r["slow_averaged"] != c["slow_averaged"] for r, c in zip(first, copy_rows))
+    assert "slow_averaged" not in rows("d", "training.slow_average_tau=0")[0]

@@ -1,13 +1,15 @@
 """``cdpr-ti train``: DDPG against the native vector environment, with checkpoints, resume and metrics.
 
 Run directory: config.toml (resolved), policy.pt (latest actor + normalizer, for ``Agent.load``),
-best_policy.pt (the best-scoring policy of all evaluations: the latest actor or the averaged target actor),
+best_policy.pt (the best-scoring policy of all evaluations: the latest actor, the averaged target actor or a
+slower average of the actor kept for evaluation only),
 critic.pt, checkpoint.pt (everything needed to resume), metrics.jsonl (one row per evaluation), summary.json
 (final and best drive quality). Every file is written atomically.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import dataclass
@@ -17,7 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, ReplayBuffer
+from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, Policy, ReplayBuffer, soft_update
 from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
 from cdpr_ti.atomic import atomic_write_text
@@ -88,6 +90,9 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     obs_dim, act_dim = env.single_observation_space.shape[0], env.single_action_space.shape[0]
     agent = DDPG(obs_dim, act_dim, ag, device, generator=gen)
     buffer = ReplayBuffer(min(ag.buffer_size, tr.total_steps), obs_dim, act_dim, device)
+    # A slow Polyak average of the actor, scored at every evaluation beside the latest and target actors; it never
+    # enters the updates (the TD target uses the target actor), so it changes nothing in the training itself.
+    slow_actor = copy.deepcopy(agent.actor) if tr.slow_average_tau > 0 else None
     noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
     steps, episodes, update_credit = 0, 0, 0.0
     returns: list[float] = []
@@ -95,6 +100,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     if resume:
         ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
         agent.load_state_dict(ckpt["agent"])
+        if slow_actor is not None:
+            slow_actor.load_state_dict(ckpt.get("slow_actor") or agent.actor_target.state_dict())
         buffer.load_state_dict(ckpt["buffer"])
         steps, episodes, noise.std, best = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt.get("best")
         gen.set_state(ckpt["generator"])
@@ -116,7 +123,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         Agent.save_policy(agent.policy(), obs_dim, act_dim, ag.hidden, run_dir / POLICY_FILE)
         atomic_torch_save(agent.critic.state_dict(), run_dir / "critic.pt")
         atomic_torch_save({"agent": agent.state_dict(), "buffer": buffer.state_dict(), "steps": steps,
-                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best},
+                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best,
+                           "slow_actor": slow_actor.state_dict() if slow_actor is not None else None},
                           run_dir / "checkpoint.pt")
 
     while steps < tr.total_steps:
@@ -141,18 +149,23 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         if buffer.size >= ag.learning_starts:
             update_credit += ag.updates_per_step
             while update_credit >= 1.0:
-                agent.update(*buffer.sample(ag.batch_size, gen))
+                updated = agent.update(*buffer.sample(ag.batch_size, gen))
+                if slow_actor is not None and "actor_loss" in updated:
+                    soft_update(slow_actor, agent.actor, tr.slow_average_tau)
                 update_credit -= 1.0
         if steps >= next_eval or steps >= tr.total_steps:
-            # Two candidates: the latest actor, and the target actor (a Polyak average of recent actors: steadier).
+            # Candidates: the latest actor, the target actor (a Polyak average of recent actors: steadier) and the
+            # slow average (steadier still: it averages over ~1 / slow_average_tau actor updates).
             candidates = {"latest": agent.policy(), "averaged": agent.target_policy()}
+            if slow_actor is not None:
+                candidates["slow_averaged"] = Policy(agent.norm, slow_actor)
             with torch.no_grad():
                 scored = {name: evaluate_policy(cfg, lambda o, p=p: p(torch.as_tensor(o, device=device)).cpu().numpy(),
                                                 tr.eval_robots, tr.eval_seed) for name, p in candidates.items()}
             latest_quality = scored["latest"]
             row = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start,
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,
-                   "averaged": scored["averaged"]}
+                   **{name: q for name, q in scored.items() if name != "latest"}}
             for name, q in scored.items():
                 if best is None or score(q, tr.best_valid_floor) > score(best, tr.best_valid_floor):
                     best = {"steps": steps, "actor": name, **q}

@@ -301,6 +301,10 @@ class Training(Section):
         0.98, description="best_policy.pt: policies with at least this fraction of valid points rank first, then by "
         "valid fraction x progress."
     )
+    slow_average_tau: Annotated[float, Field(ge=0, le=1)] = Field(
+        2.5e-4, description="Rate per actor update of a slow Polyak average of the actor, scored at every evaluation "
+        "as a candidate for best_policy.pt and never used in the updates (0: off)."
+    )
     eval_seed: int = Field(12345, description="Seed of the evaluation robots (differs from training).")
     seed: int = Field(0, description="Seed of networks, noise and training robots.")
     device: Literal["cpu", "cuda", "auto"] = Field("auto", description="Torch device; 'auto' follows simulation.arch.")
