@@ -100,7 +100,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     if resume:
         ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
         agent.load_state_dict(ckpt["agent"])
-        if slow_actor is not None:
+        if slow_actor is not None:  # checkpoints written before the slow average start it from the target actor
             slow_actor.load_state_dict(ckpt.get("slow_actor") or agent.actor_target.state_dict())
         buffer.load_state_dict(ckpt["buffer"])
         steps, episodes, noise.std, best = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt.get("best")
