@@ -43,6 +43,10 @@ def test_training_survives_sigkill_and_resumes(tmp_path):
         proc.wait()
     saved = torch.load(run / "checkpoint.pt", weights_only=False)
     assert saved["steps"] >= 1600 and saved["steps"] % 32 == 0
+    # The slow average is saved for the resume, and it is its own network (neither the actor nor its target).
+    slow, agent_state = saved["slow_actor"], saved["agent"]
+    for other in (agent_state["actor"], agent_state["actor_target"]):
+        assert set(slow) == set(other) and any(not torch.equal(slow[k], other[k]) for k in slow)
     Agent.load(run)  # the policy written next to the checkpoint loads
     # Resume with a smaller total so that the test ends: the run's own config is used, total overridden in it.
     cfg_text = (run / "config.toml").read_text().replace("total_steps = 2000000", f"total_steps = {saved['steps'] + 3200}")
