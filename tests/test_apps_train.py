@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from cdpr_ti import load_config
 from cdpr_ti.agent import Agent
+import cdpr_ti.apps.train as train_module
 from cdpr_ti.apps.train import evaluate_policy, score, train
 from cli.main import app
 
@@ -24,7 +25,7 @@ TINY = [
 ]
 
 
-def test_training_survives_sigkill_and_resumes(tmp_path):
+def test_training_survives_sigkill_and_resumes(tmp_path, monkeypatch):
     run = tmp_path / "run"
     code = (
         "from cdpr_ti import load_config; from cdpr_ti.apps.train import train; "
@@ -53,8 +54,17 @@ def test_training_survives_sigkill_and_resumes(tmp_path):
     (run / "config.toml").write_text(cfg_text)
     with (run / "metrics.jsonl").open("a") as log:  # as if killed between an evaluation and its checkpoint
         log.write(json.dumps({"steps": saved["steps"] + 32, "valid_fraction": 0.0}) + "\n")
+    # The resumed run moves on from the saved slow average: catch it at its first update after the restart.
+    first_moved = []
+    real_soft_update = train_module.soft_update
+    def spy(target, source, tau):
+        if not first_moved:
+            first_moved.append({k: v.clone() for k, v in target.state_dict().items()})
+        real_soft_update(target, source, tau)
+    monkeypatch.setattr(train_module, "soft_update", spy)
     summary = train(None, run, resume=True)
     assert summary["steps"] == saved["steps"] + 3200
+    assert all(torch.equal(first_moved[0][k], slow[k]) for k in slow)
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["steps"] == summary["steps"]
     assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
@@ -134,19 +144,27 @@ def test_best_policy_is_kept_with_its_score(tmp_path):
     assert score(again, 0.6) == pytest.approx(best_score, abs=1e-9)
 
 
-def test_training_is_deterministic_and_the_slow_average_follows_its_rate(tmp_path):
-    """Same seed and config: identical rows. The slow average never feeds the updates, so its rate changes
-    nothing else; at rate 1 it is a copy of the latest actor, so it scores exactly as the latest one."""
+def test_training_is_deterministic_and_the_slow_average_follows_its_rate(tmp_path, monkeypatch):
+    """Same seed and config: identical rows. The slow average is moved once per actor update at its rate and
+    never feeds the updates, so its rate changes nothing else; at rate 1 it is a copy of the latest actor, so
+    it scores exactly as the latest one; at 0 it is absent."""
     def rows(name, *overrides):
         train(load_config(overrides=[*TINY, *overrides]), tmp_path / name)
         return [{k: v for k, v in json.loads(line).items() if k != "wall_s"}
                 for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
 
-    first, again = rows("a"), rows("b")
-    assert first == again
+    rates = []
+    real_soft_update = train_module.soft_update
+    monkeypatch.setattr(train_module, "soft_update", lambda t, s, tau: (rates.append(tau), real_soft_update(t, s, tau)))
+    first = rows("a")
+    monkeypatch.undo()
+    updates = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)["agent"]["num_updates"]
+    policy_delay = load_config(overrides=TINY).agent.policy_delay
+    assert rates == [load_config(overrides=TINY).training.slow_average_tau] * (updates // policy_delay)
+    assert rows("b") == first
     copy_rows = rows("c", "training.slow_average_tau=1.0")
     strip = lambda rs: [{k: v for k, v in r.items() if k != "slow_averaged"} for r in rs]
     assert strip(copy_rows) == strip(first)
     assert all(r["slow_averaged"] == {k: r[k] for k in r["slow_averaged"]} for r in copy_rows)
     assert any(r["slow_averaged"] != c["slow_averaged"] for r, c in zip(first, copy_rows))
-    assert "slow_averaged" not in rows("d", "training.slow_average_tau=0")[0]
+    assert rows("d", "training.slow_average_tau=0") == strip(first)

@@ -149,8 +149,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         if buffer.size >= ag.learning_starts:
             update_credit += ag.updates_per_step
             while update_credit >= 1.0:
-                updated = agent.update(*buffer.sample(ag.batch_size, gen))
-                if slow_actor is not None and "actor_loss" in updated:
+                losses = agent.update(*buffer.sample(ag.batch_size, gen))
+                if slow_actor is not None and "actor_loss" in losses:
                     soft_update(slow_actor, agent.actor, tr.slow_average_tau)
                 update_credit -= 1.0
         if steps >= next_eval or steps >= tr.total_steps:
