@@ -29,7 +29,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cdpr_ti.agent import Agent
-from cdpr_ti.apps.train import evaluate_policy, train
+from cdpr_ti.apps.train import evaluate_policy, row_qualities, train
 from cdpr_ti.config import load_config
 
 GOAL = {"valid_fraction": 0.98, "directionality": 0.9, "progress": 0.5}
@@ -42,7 +42,7 @@ def meets_goal(quality: dict) -> bool:
 
 def goal_quality(row: dict) -> dict | None:
     """The quality of the row's latest, averaged or slow-averaged actor that meets the goal (None if none does)."""
-    return next((q for q in (row, row.get("averaged"), row.get("slow_averaged")) if q and meets_goal(q)), None)
+    return next((q for q in row_qualities(row).values() if meets_goal(q)), None)
 
 
 def run_one(overrides: list[str], run_dir: Path) -> dict:

@@ -15,10 +15,9 @@ from typer.testing import CliRunner
 from cdpr_ti import load_config
 from cdpr_ti.agent import Agent
 import cdpr_ti.apps.train as train_module
-from cdpr_ti.apps.train import evaluate_policy, score, train
+from cdpr_ti.apps.train import evaluate_policy, row_qualities, score, train
 from cli.main import app
 
-CANDIDATES = ("latest", "averaged", "slow_averaged")  # the row itself holds the latest actor's quality
 TINY = [
     "training.total_steps=6400", "training.num_envs=32", "training.checkpoint_every=1600", "training.eval_every=3200",
     "training.eval_robots=8", "agent.learning_starts=1000", "agent.hidden=[32, 32]", "agent.batch_size=64",
@@ -70,7 +69,7 @@ def test_training_survives_sigkill_and_resumes(tmp_path, monkeypatch):
     assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
     # The best policy is the best over the whole run, the evaluations before the kill included.
     floor = load_config(path=run / "config.toml").training.best_valid_floor
-    best_score = max(score(r.get(name, r), floor) for r in rows for name in CANDIDATES)
+    best_score = max(score(q, floor) for r in rows for q in row_qualities(r).values())
     assert score(summary["best"], floor) == pytest.approx(best_score)
     for name in ("config.toml", "policy.pt", "critic.pt", "checkpoint.pt", "metrics.jsonl", "summary.json"):
         assert (run / name).is_file(), name
@@ -134,7 +133,7 @@ def test_best_policy_is_kept_with_its_score(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     # Each evaluation scores the latest actor, the averaged (target) actor and the slow average, in that order;
     # the first best of all is kept.
-    candidates = [(score(r.get(name, r), 0.6), r["steps"], name) for r in rows for name in CANDIDATES]
+    candidates = [(score(q, 0.6), r["steps"], name) for r in rows for name, q in row_qualities(r).items()]
     best_score, best_steps, best_actor = max(candidates, key=lambda c: c[0])
     assert (summary["best"]["steps"], summary["best"]["actor"]) == (best_steps, best_actor)
     assert score(summary["best"], 0.6) == pytest.approx(best_score)

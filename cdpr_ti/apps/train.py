@@ -59,6 +59,12 @@ def score(q: dict, valid_floor: float = 0.0) -> tuple[bool, float]:
     return q["valid_fraction"] >= valid_floor, q["valid_fraction"] * max(q["progress"], 0.0)
 
 
+def row_qualities(row: dict) -> dict[str, dict]:
+    """The drive quality of each policy a metrics.jsonl row scored, in scoring order: the row itself holds the
+    latest actor's, ``averaged`` and ``slow_averaged`` the two averages' (when present)."""
+    return {"latest": row, **{name: row[name] for name in ("averaged", "slow_averaged") if name in row}}
+
+
 def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
     """Drive quality of ``act`` on ``robots`` unknown robots (seeded set) with drive constraints and compensator."""
     dcfg = drive_config(cfg)
