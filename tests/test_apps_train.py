@@ -67,6 +67,11 @@ def test_training_survives_sigkill_and_resumes(tmp_path, monkeypatch):
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["steps"] == summary["steps"]
     assert all(a["steps"] < b["steps"] for a, b in zip(rows, rows[1:]))
+    # Wall time counts the whole run: the rows after the restart go on from the checkpoint's training time.
+    assert saved["wall_s"] > 0
+    resumed = [r for r in rows if r["steps"] > saved["steps"]]
+    assert resumed and all(r["wall_s"] > saved["wall_s"] for r in resumed) and summary["wall_s"] > saved["wall_s"]
+    assert all(a["wall_s"] < b["wall_s"] for a, b in zip(rows, rows[1:]))
     # The best policy is the best over the whole run, the evaluations before the kill included.
     floor = load_config(path=run / "config.toml").training.best_valid_floor
     best_score = max(score(q, floor) for r in rows for q in row_qualities(r).values())

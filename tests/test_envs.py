@@ -196,7 +196,7 @@ def test_shaped_reward_matches_formula(vec):
     d1 = np.linalg.norm(pose[:, :3] - TARGET, axis=1)
     lo, hi = 10.0 + 5.0, 150.0 - 5.0
     band = (np.maximum(lo - tension, 0) + np.maximum(tension - hi, 0)).mean(axis=1) / 10.0
-    expected = (2.0 * (d0 - d1) / BOUND - 0.0 * d1 / d0 - 5.0 * band - (pose[:, 3:] ** 2).sum(axis=1) + 1.0 * ~terminated
+    expected = (2.0 * (d0 - d1) / BOUND - 0.0 * d1 / d0 - 5.0 * band - 0.5 * (pose[:, 3:] ** 2).sum(axis=1) + 1.0 * ~terminated
                 - 20.0 * terminated)
     np.testing.assert_allclose(reward, expected, rtol=1e-9, atol=1e-9)
 

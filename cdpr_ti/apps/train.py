@@ -103,6 +103,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     steps, episodes, update_credit = 0, 0, 0.0
     returns: list[float] = []
     best = None  # {"steps", "actor", quality...} of best_policy.pt
+    wall_before = 0.0  # s of training before this process (from the checkpoint when resuming)
     if resume:
         ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
         agent.load_state_dict(ckpt["agent"])
@@ -110,6 +111,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             slow_actor.load_state_dict(ckpt.get("slow_actor") or agent.actor_target.state_dict())
         buffer.load_state_dict(ckpt["buffer"])
         steps, episodes, noise.std, best = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt.get("best")
+        wall_before = ckpt.get("wall_s", 0.0)  # checkpoints written before it was saved count from the restart
         gen.set_state(ckpt["generator"])
         # Rows logged after the checkpoint belong to work that is redone now.
         log = run_dir / "metrics.jsonl"
@@ -125,11 +127,15 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     metrics = (run_dir / "metrics.jsonl").open("a")
     start, start_steps = time.perf_counter(), steps
 
+    def wall_s() -> float:
+        """Training wall time of the whole run so far, s (the time lost to an interruption not counted)."""
+        return wall_before + time.perf_counter() - start
+
     def save_checkpoint():
         Agent.save_policy(agent.policy(), obs_dim, act_dim, ag.hidden, run_dir / POLICY_FILE)
         atomic_torch_save(agent.critic.state_dict(), run_dir / "critic.pt")
         atomic_torch_save({"agent": agent.state_dict(), "buffer": buffer.state_dict(), "steps": steps,
-                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best,
+                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best, "wall_s": wall_s(),
                            "slow_actor": slow_actor.state_dict() if slow_actor is not None else None},
                           run_dir / "checkpoint.pt")
 
@@ -169,7 +175,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                 scored = {name: evaluate_policy(cfg, lambda o, p=p: p(torch.as_tensor(o, device=device)).cpu().numpy(),
                                                 tr.eval_robots, tr.eval_seed) for name, p in candidates.items()}
             latest_quality = scored["latest"]
-            row = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start,
+            row = {"steps": steps, "episodes": episodes, "wall_s": wall_s(),
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,
                    **{name: q for name, q in scored.items() if name != "latest"}}
             for name, q in scored.items():
@@ -187,7 +193,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             on_progress(Progress(steps, tr.total_steps, episodes, rate,
                                  float(np.mean(returns[-100:])) if returns else float("nan"), latest_quality))
     metrics.close()
-    summary = {"steps": steps, "episodes": episodes, "wall_s": time.perf_counter() - start, **(latest_quality or {}),
+    summary = {"steps": steps, "episodes": episodes, "wall_s": wall_s(), **(latest_quality or {}),
                "best": best}
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary

@@ -209,7 +209,7 @@ class ShapedReward(Section):
         None, description="Upper margin of the tension band below F_max, N (None: band_margin)."
     )
     band_scale: Positive = Field(10.0, description="N.")
-    orientation: float = 1.0
+    orientation: float = 0.5
     smoothness: float = Field(0.0, description="Weight of the penalty on the change of the normalized action.")
     alive: float = Field(
         1.0, description="Bonus per step that does not terminate (with discount gamma, termination then also costs "
