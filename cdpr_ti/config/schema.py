@@ -284,7 +284,7 @@ class Training(Section):
     """How `cdpr-ti train` runs."""
 
     num_envs: Annotated[int, Field(ge=1)] = Field(64, description="Robots simulated per step.")
-    total_steps: Annotated[int, Field(ge=1)] = Field(1_000_000, description="Environment transitions (robots x steps).")
+    total_steps: Annotated[int, Field(ge=1)] = Field(2_000_000, description="Environment transitions (robots x steps).")
     anchors: Literal["fixed", "per_episode"] = Field(
         "per_episode",
         description="'fixed': every robot uses the nominal anchors (the paper's method); 'per_episode': anchors "
