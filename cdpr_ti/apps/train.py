@@ -135,7 +135,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         Agent.save_policy(agent.policy(), obs_dim, act_dim, ag.hidden, run_dir / POLICY_FILE)
         atomic_torch_save(agent.critic.state_dict(), run_dir / "critic.pt")
         atomic_torch_save({"agent": agent.state_dict(), "buffer": buffer.state_dict(), "steps": steps,
-                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best, "wall_s": wall_s(),
+                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best,
+                           "wall_s": wall_s(),
                            "slow_actor": slow_actor.state_dict() if slow_actor is not None else None},
                           run_dir / "checkpoint.pt")
 
