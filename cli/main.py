@@ -6,57 +6,17 @@ from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
-from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cdpr_ti.config import PRESETS, Config, ConfigError, load_config, make_config, to_toml
+from cdpr_ti.config import ConfigError, load_config, make_config, to_toml
+from cli.common import (ConfigOpt, PresetOpt, SetOpt, check_output_path, err, fail, load_agent, out,
+                        resolve)
 
 app = typer.Typer(help="Drive cable-driven parallel robots of unknown geometry. Every command reads the same configuration (--preset, --config FILE, --set a.b=v).", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 config_app = typer.Typer(help="Show or check configurations.", no_args_is_help=True)
 app.add_typer(config_app, name="config")
-out = Console()
-err = Console(stderr=True)
-
-PresetOpt = Annotated[Optional[str], typer.Option("--preset", "-p", help=f"Start from a shipped preset: {', '.join(PRESETS)}.")]
-ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML file (may name its own 'preset').")]
-SetOpt = Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override one field: section.field=value (repeatable).")]
-
-
-def fail(problems: list[tuple[str, str]], code: int = 2):
-    err.print("[bold red]invalid configuration[/]")
-    for path, msg in problems:
-        err.print(f"  [yellow]{escape(path)}[/]: {escape(msg)}")
-    raise typer.Exit(code)
-
-
-def load_agent(run: Path, which: str, missing_hint: str = ""):
-    """``Agent.load(run, which)``, or exit with a message naming RUN_DIR or the config field that does not fit."""
-    from cdpr_ti.agent import Agent
-    from cdpr_ti.agent.policy import CONFIG_FILE
-
-    try:
-        return Agent.load(run, which=which)
-    except FileNotFoundError as e:
-        fail([("RUN_DIR", f"{e}{missing_hint}")])
-    except ConfigError as e:
-        fail([(f"{run}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
-    except (RuntimeError, KeyError, ValueError) as e:
-        fail([("RUN_DIR", f"{run}: the policy does not load with its config.toml ({e})")])
-
-
-def check_output_path(option: str, path: Path | None) -> None:
-    """Exit with a message naming ``option`` when a file cannot be written at ``path``."""
-    if path is not None and (path.is_dir() or any(p.exists() and not p.is_dir() for p in path.parents)):
-        fail([(option, f"cannot write a file at {path} (it is a folder, or a folder above it is a file)")])
-
-
-def resolve(preset: str | None, config: Path | None, overrides: list[str] | None) -> Config:
-    try:
-        return load_config(preset=preset, path=config, overrides=overrides or [])
-    except ConfigError as e:
-        fail(e.problems)
 
 
 @config_app.command("show")
@@ -335,7 +295,7 @@ def _print_evaluation(result) -> None:
           lambda m: [f"{m['valid_fraction']:.1%}", str(m["short_drives"]), f"{m['directionality']:.2f}",
                      f"{m['progress']:.3f}", f"{m['heading_deg']:+.0f}" if "heading_deg" in m else "",
                      f"{m['rope_speed'] * 1e3:.2f}"])
-    table(f"Tensions (all driven points) and orientation (valid points)",
+    table("Tensions (all driven points) and orientation (valid points)",
           ["driver", f"in [{mech.tension_min:g}, {mech.tension_max:g}] N", "min..max N", "alpha rad", "beta rad", "gamma rad"],
           lambda m: [f"{m['in_range']:.1%}", f"{m['tension_min']:.0f}..{m['tension_max']:.0f}", _range(m["alpha_min"], m["alpha_max"]),
                      _range(m["beta_min"], m["beta_max"]), _range(m["gamma_min"], m["gamma_max"])])
@@ -388,3 +348,6 @@ def export(
     out.print(f"  output  {names[1]:<13} (batch, {agent.act_dim}) float32 in [-1, 1], one command per rope")
     if format_ == "onnx":
         out.print("  metadata: obs_dim, act_dim, observation layout, action_bound, target, config")
+
+
+# Command groups of their own modules register here.
