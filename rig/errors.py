@@ -18,3 +18,14 @@ class DeviceTimeout(DeviceError):
 
 class ChecksumError(DeviceError):
     """A reply failed its checksum / CRC (after its retries)."""
+
+
+class AxisError(DeviceError):
+    """A drive axis reports an error code of its own (e.g. 0x800: its watchdog expired)."""
+
+    def __init__(self, message: str, rope: int, board: int, axis: int, code: int) -> None:
+        super().__init__(message)
+        self.rope = rope
+        self.board = board
+        self.axis = axis
+        self.code = code

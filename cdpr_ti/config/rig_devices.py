@@ -1,0 +1,165 @@
+"""Configuration of the rig's devices: the winch drives (ODrive boards) and the tension DAQ (Modbus RTU).
+
+These models are sections of the ``rig`` part of the one configuration tree (see ``cdpr_ti.config.rig``).
+Units: metres, seconds, newtons; motor positions in the drive's own units (turns on ODrive firmware >= 0.5).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+
+from cdpr_ti.config.schema import Positive, Section
+
+Retries = Annotated[int, Field(ge=0, le=10)]
+
+
+class OdriveBoardConfig(Section):
+    """One ODrive board (two axes) on one serial port."""
+
+    url: str | None = Field(
+        None,
+        description="Serial port of the board: a device path (/dev/ttyACM0), a pty path, or a pyserial URL "
+        "(socket://127.0.0.1:5000). None: not set (the rig cannot open it).",
+    )
+    baudrate: Annotated[int, Field(ge=1200, le=4_000_000)] = Field(115200, description="UART baud rate (ignored on USB CDC).")
+    timeout: Annotated[float, Field(gt=0, le=5)] = Field(0.05, description="Time to wait for one reply line, s.")
+
+
+class RopeDrive(Section):
+    """Which axis winds one rope, and how rope length maps to motor position.
+
+    units = direction * gear_ratio * units_per_turn * d / (2 pi drum_radius), d = rope reeled in, m.
+    """
+
+    board: Annotated[int, Field(ge=0)] = Field(description="Index into winches.boards.")
+    axis: Literal[0, 1] = Field(description="Axis (motor) of that board.")
+    drum_radius: Positive = Field(0.03, description="Radius of the winch drum at the rope, m.")
+    gear_ratio: Positive = Field(1.0, description="Motor turns per drum turn.")
+    units_per_turn: Positive = Field(
+        1.0, description="Drive position units per motor turn: 1 on ODrive firmware >= 0.5 (turns), the encoder CPR on 0.4 (counts)."
+    )
+    direction: Literal[1, -1] = Field(1, description="Sign of the motor position change when the rope is reeled in.")
+
+    @property
+    def units_per_metre(self) -> float:
+        """Drive position units per metre of rope reeled in (signed)."""
+        return self.direction * self.gear_ratio * self.units_per_turn / (2.0 * math.pi * self.drum_radius)
+
+
+class Winches(Section):
+    """The winch drives: n ropes on ceil(n / 2) ODrive boards speaking the ASCII protocol."""
+
+    backend: Literal["odrive"] = Field("odrive", description="Drive protocol; 'odrive': ODrive ASCII protocol.")
+    boards: list[OdriveBoardConfig] = Field(
+        default_factory=lambda: [OdriveBoardConfig() for _ in range(4)],
+        min_length=1,
+        description="The boards, one serial port each (default: 4 boards, ports not set).",
+    )
+    ropes: list[RopeDrive] = Field(
+        default_factory=lambda: [RopeDrive(board=i // 2, axis=i % 2) for i in range(8)],
+        min_length=1,
+        description="One drive per rope, in the simulator's rope order (default: rope i on board i // 2, axis i % 2).",
+    )
+    checksum: bool = Field(True, description="Append '*checksum' to every line (the board then checksums its replies).")
+    retries: Retries = Field(2, description="Repeats of a query after a missing, malformed or bad-checksum reply.")
+    setpoint: Literal["p", "q"] = Field("p", description="'p': streamed position setpoint; 'q': setpoint with limits.")
+    velocity_limit: Positive | None = Field(None, description="Velocity limit sent with 'q', drive units per s (None: none).")
+    torque_limit: Positive | None = Field(None, description="Torque limit sent with 'q' (needs velocity_limit), N m (None: none).")
+    watchdog_timeout: Annotated[float, Field(ge=0, le=10)] = Field(
+        0.1, description="Axis watchdog timeout armed when driving starts, s (0: no watchdog; the axes hold without setpoints)."
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Winches:
+        used: dict[tuple[int, int], int] = {}
+        for i, rope in enumerate(self.ropes):
+            if rope.board >= len(self.boards):
+                raise ValueError(f"rig.winches.ropes[{i}].board = {rope.board} but only {len(self.boards)} boards are configured")
+            if (rope.board, rope.axis) in used:
+                raise ValueError(
+                    f"rig.winches.ropes[{i}] and rig.winches.ropes[{used[(rope.board, rope.axis)]}] both use board {rope.board} axis {rope.axis}"
+                )
+            used[(rope.board, rope.axis)] = i
+        if self.torque_limit is not None and self.velocity_limit is None:
+            raise ValueError("rig.winches.torque_limit needs rig.winches.velocity_limit ('q' takes them in that order)")
+        return self
+
+
+DataType = Literal["int16", "uint16", "int32", "uint32", "float32"]
+
+
+class TensionDaqConfig(Section):
+    """The tension DAQ: all load-cell channels in one Modbus RTU read (function 3 or 4) over RS485."""
+
+    url: str | None = Field(
+        None, description="Serial port (/dev/ttyUSB0), pty path or pyserial URL (socket://127.0.0.1:5020). None: not set."
+    )
+    baudrate: Annotated[int, Field(ge=1200, le=4_000_000)] = Field(115200, description="Baud rate.")
+    parity: Literal["N", "E", "O"] = Field("N", description="Parity.")
+    stopbits: Literal[1, 2] = Field(1, description="Stop bits.")
+    bytesize: Literal[7, 8] = Field(8, description="Data bits.")
+    timeout: Annotated[float, Field(gt=0, le=5)] = Field(0.02, description="Time to wait for one reply, s.")
+    retries: Retries = Field(1, description="Repeats of a read after a missing or corrupt reply.")
+    device_id: Annotated[int, Field(ge=1, le=247)] = Field(1, description="Modbus device (slave) address.")
+    function: Literal[3, 4] = Field(3, description="3: read holding registers; 4: read input registers.")
+    start_address: Annotated[int, Field(ge=0, le=65535)] = Field(0, description="Register of channel 0 (0-based, as on the wire).")
+    channels: Annotated[int, Field(ge=1, le=60)] = Field(8, description="Number of tension channels (= ropes).")
+    data_type: DataType = Field("int32", description="Encoding of one channel's value.")
+    word_order: Literal["big", "little"] = Field("big", description="32-bit values: 'big' = high word first.")
+    byte_order: Literal["big", "little"] = Field("big", description="Bytes within a register: 'big' is the Modbus standard.")
+    stride: Annotated[int, Field(ge=1, le=8)] | None = Field(
+        None, description="Registers from one channel to the next (None: the data type's width, i.e. packed)."
+    )
+    scale: float | list[float] = Field(1.0, description="N per count, one for all channels or one per channel.")
+    offset: float | list[float] = Field(0.0, description="N added after scaling, one or one per channel.")
+    tare_samples: Annotated[int, Field(ge=1, le=10000)] = Field(20, description="Readings averaged by the software tare.")
+    tare_coil: Annotated[int, Field(ge=0, le=65535)] | None = Field(
+        None, description="Coil written ON to zero the device (function 5); None: no device tare."
+    )
+    tare_register: Annotated[int, Field(ge=0, le=65535)] | None = Field(
+        None, description="Holding register written with tare_value to zero the device (function 6); None: none."
+    )
+    tare_value: Annotated[int, Field(ge=0, le=65535)] = Field(1, description="Value written to tare_register.")
+
+    @property
+    def width(self) -> int:
+        """Registers holding one channel's value."""
+        return 1 if self.data_type in ("int16", "uint16") else 2
+
+    @property
+    def channel_stride(self) -> int:
+        return self.width if self.stride is None else self.stride
+
+    @property
+    def register_count(self) -> int:
+        """Registers read in one request (all channels)."""
+        return self.channel_stride * (self.channels - 1) + self.width
+
+    @property
+    def scales(self) -> list[float]:
+        """N per count of each channel."""
+        return self.scale if isinstance(self.scale, list) else [self.scale] * self.channels
+
+    @property
+    def offsets(self) -> list[float]:
+        """N added to each channel after scaling."""
+        return self.offset if isinstance(self.offset, list) else [self.offset] * self.channels
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TensionDaqConfig:
+        for name in ("scale", "offset"):
+            value = getattr(self, name)
+            if isinstance(value, list) and len(value) != self.channels:
+                raise ValueError(f"rig.daq.{name} has {len(value)} values but rig.daq.channels = {self.channels}")
+        if self.stride is not None and self.stride < self.width:
+            raise ValueError(f"rig.daq.stride = {self.stride} is smaller than one {self.data_type} ({self.width} registers)")
+        if self.register_count > 125:
+            raise ValueError(f"rig.daq reads {self.register_count} registers; one Modbus read allows at most 125")
+        if self.start_address + self.register_count > 65536:
+            raise ValueError("rig.daq.start_address + the registers read run past register 65535")
+        if self.tare_coil is not None and self.tare_register is not None:
+            raise ValueError("set at most one of rig.daq.tare_coil and rig.daq.tare_register")
+        return self

@@ -1,0 +1,355 @@
+"""Winch drives on ODrive boards over the ODrive ASCII protocol (see ``rig/PROTOCOL.md``).
+
+:class:`OdriveBoard` speaks to one board (two axes, one serial port); :class:`WinchGroup` drives n ropes on
+ceil(n / 2) boards in metres of rope reeled in since homing (positive = reeled in, rope shorter).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Self
+
+import numpy as np
+
+from cdpr_ti.config.rig_devices import OdriveBoardConfig, Winches
+from rig.errors import AxisError, DeviceError, RigError
+from rig.serial_link import LineLink
+
+AXIS_STATE_IDLE = 1
+AXIS_STATE_CLOSED_LOOP_CONTROL = 8
+AXIS_ERROR_WATCHDOG_TIMER_EXPIRED = 0x800
+
+AXIS_ERROR_NAMES = {
+    0x1: "INVALID_STATE",
+    0x40: "MOTOR_FAILED",
+    0x80: "SENSORLESS_ESTIMATOR_FAILED",
+    0x100: "ENCODER_FAILED",
+    0x200: "CONTROLLER_FAILED",
+    0x800: "WATCHDOG_TIMER_EXPIRED",
+    0x1000: "MIN_ENDSTOP_PRESSED",
+    0x2000: "MAX_ENDSTOP_PRESSED",
+    0x4000: "ESTOP_REQUESTED",
+    0x20000: "HOMING_WITHOUT_ENDSTOP",
+    0x40000: "OVER_TEMP",
+    0x80000: "UNKNOWN_POSITION",
+}
+"""ODrive 0.5 axis error bits (odrive-interface.yaml, ODrive.Axis.Error)."""
+
+ERROR_REPLIES = ("invalid command format", "invalid motor", "invalid property", "not implemented", "unknown command")
+"""Reply lines by which the firmware rejects a line."""
+
+STATE_CHANGE_TIMEOUT = 2.0
+"""Time allowed for an axis to reach a requested state, s."""
+
+
+def describe_axis_error(code: int) -> str:
+    """``code`` as hex and its flag names, e.g. '0x800 (WATCHDOG_TIMER_EXPIRED)'."""
+    names = [name for bit, name in AXIS_ERROR_NAMES.items() if code & bit]
+    unknown = code & ~sum(AXIS_ERROR_NAMES)
+    if unknown:
+        names.append(f"0x{unknown:x}")
+    return f"0x{code:x} ({' | '.join(names) or 'none'})"
+
+
+def _reject_error_reply(url: str, command: str, reply: str) -> None:
+    if reply.startswith(ERROR_REPLIES):
+        raise DeviceError(f"{url!r} rejected {command!r}: {reply!r}")
+
+
+def _one_reply(url: str, command: str) -> Callable[[list[str]], str]:
+    def parse(lines: list[str]) -> str:
+        _reject_error_reply(url, command, lines[0])
+        return lines[0]
+
+    return parse
+
+
+def parse_feedback(reply: str) -> tuple[float, float]:
+    """The ``pos vel`` of an ``f`` reply (drive units, units/s); :class:`DeviceError` if it is anything else."""
+    fields = reply.split()
+    try:
+        if len(fields) != 2:
+            raise ValueError
+        pos, vel = float(fields[0]), float(fields[1])
+    except ValueError:
+        raise DeviceError(f"feedback reply {reply[:80]!r} is not 'pos vel'") from None
+    if not (np.isfinite(pos) and np.isfinite(vel)):
+        raise DeviceError(f"feedback reply {reply[:80]!r} is not finite")
+    return pos, vel
+
+
+def parse_int(reply: str) -> int:
+    """An integer property value; :class:`DeviceError` if the reply is not one."""
+    try:
+        return int(reply.strip())
+    except ValueError:
+        raise DeviceError(f"reply {reply[:80]!r} is not an integer") from None
+
+
+class OdriveBoard:
+    """One ODrive board (axes 0 and 1) on one serial port. Positions and velocities in drive units (turns)."""
+
+    def __init__(self, cfg: OdriveBoardConfig, with_checksum: bool = True, retries: int = 2) -> None:
+        self.url = cfg.url
+        self.link = LineLink(cfg.url, cfg.baudrate, cfg.timeout, with_checksum, retries)
+
+    def open(self) -> None:
+        self.link.open()
+
+    def close(self) -> None:
+        self.link.close()
+
+    def read(self, prop: str) -> str:
+        """``r prop``: the property's value as text (DeviceError if the board does not know it)."""
+        command = f"r {prop}"
+        return self.link.request([command], _one_reply(self.url, command))
+
+    def write(self, prop: str, value: float | str, verify: bool = False) -> None:
+        """``w prop value`` (no reply on success). verify: read it back and check the board took it."""
+        self.link.send([f"w {prop} {value}"])
+        if verify:
+            echoed = self.read(prop)
+            try:
+                same = float(echoed) == float(value)
+            except ValueError:
+                same = echoed == str(value)
+            if not same:
+                raise DeviceError(f"{self.url!r}: wrote {prop} = {value} but it reads {echoed!r}")
+
+    def info(self) -> dict[str, str]:
+        """``i``: hardware and firmware version and serial number, plus ``vbus_voltage``."""
+
+        def parse(lines: list[str]) -> dict[str, str]:
+            info = {}
+            for line in lines:
+                key, sep, value = line.partition(": ")
+                if not sep:
+                    raise DeviceError(f"{self.url!r}: info line {line[:80]!r} is not 'key: value'")
+                info[key.strip().lower().replace(" ", "_")] = value.strip()
+            return info
+
+        info = self.link.request(["i"], parse, lines=3)
+        info["vbus_voltage"] = self.read("vbus_voltage")
+        return info
+
+    def feed_watchdog(self, axis: int) -> None:
+        self.link.send([f"u {axis}"])
+
+    def axis_error(self, axis: int) -> int:
+        """The axis error bits (``r axisK.error``); 0 = none."""
+        return parse_int(self.read(f"axis{axis}.error"))
+
+    def clear_errors(self) -> None:
+        """``sc``: clear every error of the board (the axes stay idle until requested into a state again)."""
+        self.link.send(["sc"])
+
+    def request_state(self, axis: int, state: int, timeout: float = STATE_CHANGE_TIMEOUT) -> None:
+        """Request an axis state and wait until the axis reports it; DeviceError with the axis error otherwise."""
+        self.write(f"axis{axis}.requested_state", state)
+        deadline = time.monotonic() + timeout
+        while (current := parse_int(self.read(f"axis{axis}.current_state"))) != state:
+            error = self.axis_error(axis)
+            if error or time.monotonic() > deadline:
+                raise DeviceError(
+                    f"{self.url!r} axis {axis} is in state {current}, not the requested {state}; "
+                    f"axis error {describe_axis_error(error)}"
+                )
+            time.sleep(0.01)
+
+
+def position_command(
+    axis: int, position: float, mode: str = "p", velocity_limit: float | None = None, torque_limit: float | None = None
+) -> str:
+    """The text of a ``p``/``q`` line; position and limits in drive units (limits only with 'q')."""
+    if not np.isfinite(position):
+        raise ValueError(f"position setpoint of axis {axis} is not finite: {position}")
+    fields = [mode, str(axis), f"{position:.6f}"]
+    if mode == "q" and velocity_limit is not None:
+        fields.append(f"{velocity_limit:.6f}")
+        if torque_limit is not None:
+            fields.append(f"{torque_limit:.6f}")
+    return " ".join(fields)
+
+
+def rope_to_units(cfg: Winches, reeled_in: np.ndarray) -> np.ndarray:
+    """(n,) m of rope reeled in -> (n,) drive position changes (units)."""
+    return np.asarray(reeled_in, dtype=float) * np.array([r.units_per_metre for r in cfg.ropes])
+
+
+def units_to_rope(cfg: Winches, units: np.ndarray) -> np.ndarray:
+    """(n,) drive position changes (units) -> (n,) m of rope reeled in."""
+    return np.asarray(units, dtype=float) / np.array([r.units_per_metre for r in cfg.ropes])
+
+
+class WinchGroup:
+    """The n winches of the rig. Lengths are (n,) m of rope reeled in since :meth:`home`, in the config's rope order.
+
+    Typical use: open(), probe(), enable(), home() at Pos0, then per period command(d) (feeds the watchdogs) and
+    feedback(); hold() on a stop; close().
+    """
+
+    def __init__(self, cfg: Winches) -> None:
+        self.cfg = cfg
+        self.boards = [OdriveBoard(b, cfg.checksum, cfg.retries) for b in cfg.boards]
+        self._home_units: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.cfg.ropes)
+
+    @property
+    def homed(self) -> bool:
+        return self._home_units is not None
+
+    def _used_boards(self) -> list[int]:
+        return sorted({r.board for r in self.cfg.ropes})
+
+    def open(self) -> None:
+        """Open every board's port; DeviceError naming the config field if a url is not set or cannot be opened."""
+        for i, board in enumerate(self.boards):
+            if board.url is None:
+                raise DeviceError(f"rig.winches.boards[{i}].url is not set (the serial port of board {i})")
+        try:
+            for board in self.boards:
+                board.open()
+        except DeviceError:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        for board in self.boards:
+            board.close()
+
+    def __enter__(self) -> Self:
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def probe(self) -> list[dict[str, str]]:
+        """What each board says about itself: url, hardware_version, firmware_version, serial_number, vbus_voltage."""
+        return [{"url": board.url, **board.info()} for board in self.boards]
+
+    def enable(self) -> None:
+        """Put every rope's axis into closed-loop position control, holding where it is, watchdog off.
+
+        The axes then hold their positions without being fed; call :meth:`arm_watchdog` when driving starts.
+        """
+        self.disarm_watchdog()
+        for rope in self.cfg.ropes:
+            self.boards[rope.board].request_state(rope.axis, AXIS_STATE_CLOSED_LOOP_CONTROL)
+
+    def arm_watchdog(self) -> None:
+        """Enable every rope's axis watchdog with the configured timeout (no-op if it is 0). From now on each axis
+        needs a setpoint (:meth:`command`, :meth:`hold`) or :meth:`feed_watchdog` within that time, or it drops to
+        idle with AXIS_ERROR_WATCHDOG_TIMER_EXPIRED."""
+        if self.cfg.watchdog_timeout <= 0:
+            return
+        for rope in self.cfg.ropes:
+            board = self.boards[rope.board]
+            board.write(f"axis{rope.axis}.config.watchdog_timeout", self.cfg.watchdog_timeout, verify=True)
+            board.feed_watchdog(rope.axis)
+            board.write(f"axis{rope.axis}.config.enable_watchdog", 1, verify=True)
+        self.feed_watchdog()
+
+    def disarm_watchdog(self) -> None:
+        """Disable every rope's axis watchdog (after :meth:`hold`, so the axes keep holding when the driver exits).
+
+        A board that fails does not stop the others from being disarmed; the first failure is raised at the end.
+        """
+        failures: list[DeviceError] = []
+        for rope in self.cfg.ropes:
+            try:
+                self.boards[rope.board].write(f"axis{rope.axis}.config.enable_watchdog", 0, verify=True)
+            except DeviceError as exc:
+                failures.append(exc)
+        if failures:
+            raise failures[0]
+
+    def disable(self) -> None:
+        """Put every rope's axis into idle (motors unpowered: the ropes are no longer held)."""
+        for rope in self.cfg.ropes:
+            self.boards[rope.board].request_state(rope.axis, AXIS_STATE_IDLE)
+
+    def feedback_units(self) -> np.ndarray:
+        """(n,) position estimates in drive units. Every board is asked before any reply is read."""
+        by_board: dict[int, list[int]] = {}
+        for i, rope in enumerate(self.cfg.ropes):
+            by_board.setdefault(rope.board, []).append(i)
+        for b, ropes in by_board.items():
+            self.boards[b].link.discard_input()
+            self.boards[b].link.send([f"f {self.cfg.ropes[i].axis}" for i in ropes])
+        units = np.empty(self.n)
+        for b, ropes in by_board.items():
+            commands = [f"f {self.cfg.ropes[i].axis}" for i in ropes]
+            positions = self.boards[b].link.request(
+                commands, lambda lines: [parse_feedback(line)[0] for line in lines], sent=True
+            )
+            units[ropes] = positions
+        return units
+
+    def home(self) -> None:
+        """Take the current rope lengths as zero (call at Pos0): stores every motor position as the offset."""
+        self._home_units = self.feedback_units()
+
+    def _require_home(self) -> np.ndarray:
+        if self._home_units is None:
+            raise RigError("the winches are not homed: call home() at Pos0 first")
+        return self._home_units
+
+    def command(self, reeled_in: Sequence[float] | np.ndarray) -> None:
+        """Position setpoints: (n,) m of rope reeled in since home. No reply; feeds every axis' watchdog."""
+        d = np.asarray(reeled_in, dtype=float)
+        if d.shape != (self.n,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"rope command must be {self.n} finite lengths in m, got {d!r}")
+        units = self._require_home() + rope_to_units(self.cfg, d)
+        self._send_per_rope(
+            [
+                position_command(rope.axis, u, self.cfg.setpoint, self.cfg.velocity_limit, self.cfg.torque_limit)
+                for rope, u in zip(self.cfg.ropes, units)
+            ]
+        )
+
+    def _send_per_rope(self, commands: list[str]) -> None:
+        """One line per rope, written to each board in one write."""
+        per_board: dict[int, list[str]] = {}
+        for rope, command in zip(self.cfg.ropes, commands):
+            per_board.setdefault(rope.board, []).append(command)
+        for b, lines in per_board.items():
+            self.boards[b].link.send(lines)
+
+    def feedback(self) -> np.ndarray:
+        """(n,) m of rope reeled in since home, from the encoders (``f`` replies)."""
+        return units_to_rope(self.cfg, self.feedback_units() - self._require_home())
+
+    def feed_watchdog(self) -> None:
+        """``u`` for every rope's axis (only needed in periods without a setpoint)."""
+        self._send_per_rope([f"u {rope.axis}" for rope in self.cfg.ropes])
+
+    def read_errors(self) -> np.ndarray:
+        """(n,) int axis error bits of each rope's axis (0 = none)."""
+        return np.array([self.boards[r.board].axis_error(r.axis) for r in self.cfg.ropes], dtype=np.int64)
+
+    def check_errors(self) -> None:
+        """Raise :class:`AxisError` for the first rope whose axis reports an error."""
+        for i, code in enumerate(self.read_errors()):
+            if code:
+                rope = self.cfg.ropes[i]
+                raise AxisError(
+                    f"rope {i} (board {rope.board} {self.boards[rope.board].url!r}, axis {rope.axis}) reports axis error "
+                    f"{describe_axis_error(int(code))}",
+                    rope=i, board=rope.board, axis=rope.axis, code=int(code),
+                )
+
+    def clear_errors(self) -> None:
+        """``sc`` on every board."""
+        for b in self._used_boards():
+            self.boards[b].clear_errors()
+
+    def hold(self) -> np.ndarray:
+        """Command the ropes to stay where the encoders are now; returns that (n,) m."""
+        d = self.feedback()
+        self.command(d)
+        return d

@@ -1,0 +1,398 @@
+"""Digital twin of ODrive boards: parses the ASCII protocol like the firmware (``ascii_protocol.cpp``) and keeps
+per-axis state (state machine, position setpoint, position estimate, watchdog, error bits), with fault injection.
+
+:class:`OdriveEmulator` is one board; :class:`WinchTwin` serves one emulator per configured board and converts
+their setpoints back to metres of rope for the simulator.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Self
+
+import numpy as np
+
+from cdpr_ti.config.rig_devices import OdriveBoardConfig, Winches
+from rig.odrive import (
+    AXIS_ERROR_WATCHDOG_TIMER_EXPIRED,
+    AXIS_STATE_CLOSED_LOOP_CONTROL,
+    AXIS_STATE_IDLE,
+    units_to_rope,
+)
+from rig.ports import ServedPort, Transport
+from rig.serial_link import END_OF_LINE, MAX_LINE_LENGTH, checksum
+
+
+@dataclass
+class OdriveFaults:
+    """Faults the emulator injects; change them at any time (from any thread).
+
+    Counters: the next N replies are affected (-1: every reply from now on, 0: none).
+    """
+
+    corrupt_checksum: int = 0
+    """Replies sent with a wrong checksum (only replies that carry one)."""
+    drop_replies: int = 0
+    """Replies not sent at all."""
+    silent: bool = False
+    """The board stops answering and ignores every line (a hung or unplugged board)."""
+    reply_delay: float = 0.0
+    """Latency added before each reply, s."""
+
+
+@dataclass
+class AxisState:
+    """One emulated axis; positions in turns, velocities in turns/s, times from ``time.monotonic()``."""
+
+    position: float = 0.0
+    setpoint: float = 0.0
+    velocity: float = 0.0
+    state: int = AXIS_STATE_IDLE
+    error: int = 0
+    watchdog_enabled: bool = False
+    watchdog_timeout: float = 0.0
+    last_feed: float = field(default_factory=time.monotonic)
+    velocity_limit: float = 2.0
+    updated: float = field(default_factory=time.monotonic)
+
+
+class OdriveEmulator:
+    """One emulated board with ``axes`` axes.
+
+    max_speed: the position estimate follows the setpoint at most this fast, turns/s (None: instantly); an axis
+    moves only in closed-loop control, and a watchdog that is not fed within its timeout puts it into idle with
+    AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, like the firmware.
+    """
+
+    HW_VERSION = (3, 6, 56)
+    FW_VERSION = (0, 5, 6)
+
+    def __init__(
+        self,
+        axes: int = 2,
+        max_speed: float | None = None,
+        initial_positions: tuple[float, ...] | None = None,
+        serial_number: str = "2061377C3548",
+        vbus_voltage: float = 24.0,
+        faults: OdriveFaults | None = None,
+    ) -> None:
+        self.max_speed = max_speed
+        self.serial_number = serial_number
+        self.vbus_voltage = vbus_voltage
+        self.faults = faults or OdriveFaults()
+        positions = initial_positions or (0.0,) * axes
+        self.axes = [AxisState(position=p, setpoint=p) for p in positions]
+        self.lines_received = 0
+        self.lines_dropped_bad_checksum = 0
+        self._buffer = bytearray()
+        self._discarding = False
+        self._lock = threading.Lock()
+
+    # --- accessors for the twin (thread-safe, state advanced to now) ---
+    def _now(self, axis: int, name: str):
+        with self._lock:
+            self._advance()
+            return getattr(self.axes[axis], name)
+
+    def setpoint(self, axis: int) -> float:
+        """Position setpoint of ``axis``, turns."""
+        return self._now(axis, "setpoint")
+
+    def position(self, axis: int) -> float:
+        """Position estimate of ``axis`` (what ``f`` reports), turns."""
+        return self._now(axis, "position")
+
+    def state(self, axis: int) -> int:
+        """Axis state: 1 idle, 8 closed-loop control."""
+        return self._now(axis, "state")
+
+    def closed_loop(self, axis: int) -> bool:
+        """True while ``axis`` is in closed-loop control (it holds or moves its rope); False when idle."""
+        return self.state(axis) == AXIS_STATE_CLOSED_LOOP_CONTROL
+
+    def error(self, axis: int) -> int:
+        """Axis error bits."""
+        return self._now(axis, "error")
+
+    def set_error(self, axis: int, code: int) -> None:
+        """Inject an axis error: its bits are set and the axis drops to idle (as the firmware does)."""
+        with self._lock:
+            self._advance()
+            self.axes[axis].error |= code
+            self.axes[axis].state = AXIS_STATE_IDLE
+
+    # --- the firmware side ---
+    def _advance(self) -> None:
+        now = time.monotonic()
+        for ax in self.axes:
+            dt = max(0.0, now - ax.updated)
+            ax.updated = now
+            if ax.state != AXIS_STATE_CLOSED_LOOP_CONTROL:
+                ax.velocity = 0.0
+                continue
+            if ax.watchdog_enabled and ax.watchdog_timeout > 0 and now - ax.last_feed > ax.watchdog_timeout:
+                ax.error |= AXIS_ERROR_WATCHDOG_TIMER_EXPIRED
+                ax.state = AXIS_STATE_IDLE
+                ax.velocity = 0.0
+                continue
+            gap = ax.setpoint - ax.position
+            if self.max_speed is not None and dt > 0:
+                step = float(np.clip(gap, -self.max_speed * dt, self.max_speed * dt))
+                ax.velocity = step / dt
+            else:
+                step, ax.velocity = gap, 0.0
+            ax.position += step
+
+    def handle(self, data: bytes) -> bytes:
+        """Bytes received -> bytes to send back (for :class:`rig.ports.ServedPort`)."""
+        replies: list[bytes] = []
+        for byte in data:
+            if byte in END_OF_LINE:
+                if not self._discarding:
+                    replies += self._process_line(bytes(self._buffer))
+                self._buffer.clear()
+                self._discarding = False
+            elif not self._discarding:
+                self._buffer.append(byte)
+                if len(self._buffer) >= MAX_LINE_LENGTH:  # too long: ignore up to the next line end
+                    self._buffer.clear()
+                    self._discarding = True
+        return b"".join(self._deliver(r) for r in replies)
+
+    def _deliver(self, reply: bytes) -> bytes:
+        f = self.faults
+        if f.silent:
+            return b""
+        if f.drop_replies:
+            f.drop_replies -= f.drop_replies > 0
+            return b""
+        if f.corrupt_checksum and b"*" in reply:
+            f.corrupt_checksum -= f.corrupt_checksum > 0
+            text, _, digits = reply.rstrip(b"\r\n").rpartition(b"*")
+            reply = text + b"*%d\r\n" % ((int(digits) + 1) % 256)
+        if f.reply_delay > 0:
+            time.sleep(f.reply_delay)
+        return reply
+
+    def _process_line(self, line: bytes) -> list[bytes]:
+        if self.faults.silent:
+            return []
+        line = line.split(b";", 1)[0]
+        star = line.find(b"*")
+        use_checksum = star >= 0
+        if use_checksum:
+            digits = line[star + 1 :].strip()
+            if not digits.isdigit() or int(digits) != checksum(line[:star]):
+                self.lines_dropped_bad_checksum += 1
+                return []  # the firmware drops a line with a bad checksum silently
+            line = line[:star]
+        try:
+            text = line.decode("ascii")
+        except UnicodeDecodeError:
+            text = "\x00"  # the firmware's parser sees garbage: "unknown command"
+        self.lines_received += 1
+        with self._lock:
+            self._advance()
+            answers = self._execute(text.strip())
+        return [self._respond(a, use_checksum) for a in answers]
+
+    @staticmethod
+    def _respond(text: str, use_checksum: bool) -> bytes:
+        data = text.encode("ascii")
+        if use_checksum:
+            data += b"*%d" % checksum(data)
+        return data + b"\r\n"
+
+    def _axis(self, args: list[str]) -> tuple[AxisState | None, str | None]:
+        try:
+            number = int(args[0])
+        except (IndexError, ValueError):
+            return None, "invalid command format"
+        if not 0 <= number < len(self.axes):
+            return None, f"invalid motor {number}"
+        return self.axes[number], None
+
+    def _execute(self, text: str) -> list[str]:
+        args = text.split()
+        if not args:  # the firmware answers an empty line (e.g. between "\r" and "\n") like an unknown command
+            return ["unknown command"]
+        cmd, rest = args[0], args[1:]
+        if cmd in ("p", "q"):
+            ax, problem = self._axis(rest)
+            if problem:
+                return [problem]
+            try:
+                values = [float(v) for v in rest[1:4]]
+            except ValueError:
+                values = []
+            if not values:
+                return ["invalid command format"]
+            ax.setpoint = values[0]
+            if cmd == "q" and len(values) >= 2:
+                ax.velocity_limit = values[1]
+            ax.last_feed = time.monotonic()
+            return []
+        if cmd in ("u", "f"):
+            ax, problem = self._axis(rest)
+            if problem:
+                return [problem]
+            if cmd == "u":
+                ax.last_feed = time.monotonic()
+                return []
+            return [f"{ax.position:f} {ax.velocity:f}"]
+        if cmd == "i":
+            hw, fw = self.HW_VERSION, self.FW_VERSION
+            return [
+                f"Hardware version: {hw[0]}.{hw[1]}-{hw[2]}V",
+                f"Firmware version: {fw[0]}.{fw[1]}.{fw[2]}",
+                f"Serial number: {self.serial_number}",
+            ]
+        if cmd[0] == "s":  # system commands (ss save, se erase, sr reboot, sc clear errors) never answer
+            if cmd[1:2] == "c":
+                for ax in self.axes:
+                    ax.error = 0
+            return []
+        if cmd == "r" and len(rest) == 1:
+            value = self._read_property(rest[0])
+            # the firmware formats a property into a 10-byte buffer: at most 9 characters come back
+            return ["invalid property" if value is None else value[:9]]
+        if cmd == "w" and len(rest) == 2:
+            return self._write_property(rest[0], rest[1])
+        if cmd in ("r", "w"):
+            return ["invalid command format"]
+        return ["unknown command"]
+
+    def _axis_property(self, name: str) -> tuple[AxisState | None, str]:
+        head, _, tail = name.partition(".")
+        if head.startswith("axis") and head[4:].isdigit() and int(head[4:]) < len(self.axes):
+            return self.axes[int(head[4:])], tail
+        return None, name
+
+    def _read_property(self, name: str) -> str | None:
+        board = {
+            "vbus_voltage": f"{self.vbus_voltage:f}",
+            "serial_number": str(int(self.serial_number, 16)),
+            "hw_version_major": str(self.HW_VERSION[0]),
+            "hw_version_minor": str(self.HW_VERSION[1]),
+            "fw_version_major": str(self.FW_VERSION[0]),
+            "fw_version_minor": str(self.FW_VERSION[1]),
+            "fw_version_revision": str(self.FW_VERSION[2]),
+        }
+        if name in board:
+            return board[name]
+        ax, tail = self._axis_property(name)
+        if ax is None:
+            return None
+        values = {
+            "error": str(ax.error),
+            "current_state": str(ax.state),
+            "requested_state": "0",
+            "config.watchdog_timeout": f"{ax.watchdog_timeout:f}",
+            "config.enable_watchdog": str(int(ax.watchdog_enabled)),
+            "controller.input_pos": f"{ax.setpoint:f}",
+            "controller.config.vel_limit": f"{ax.velocity_limit:f}",
+            "encoder.pos_estimate": f"{ax.position:f}",
+            "encoder.vel_estimate": f"{ax.velocity:f}",
+        }
+        return values.get(tail)
+
+    def _write_property(self, name: str, value: str) -> list[str]:
+        ax, tail = self._axis_property(name)
+        if ax is None or tail not in ("requested_state", "config.watchdog_timeout", "config.enable_watchdog", "controller.input_pos"):
+            return ["invalid property"]
+        try:
+            number = float(value)
+        except ValueError:
+            return ["not implemented"]
+        if tail == "requested_state":
+            if int(number) == AXIS_STATE_CLOSED_LOOP_CONTROL and ax.error == 0:
+                ax.state = AXIS_STATE_CLOSED_LOOP_CONTROL
+                ax.setpoint = ax.position  # the firmware starts closed-loop control holding the current position
+                ax.last_feed = time.monotonic()
+            elif int(number) == AXIS_STATE_IDLE:
+                ax.state = AXIS_STATE_IDLE
+            elif int(number) == AXIS_STATE_CLOSED_LOOP_CONTROL:
+                ax.error |= 0x1  # INVALID_STATE: an axis with an error cannot enter closed loop
+        elif tail == "config.watchdog_timeout":
+            ax.watchdog_timeout = number
+        elif tail == "config.enable_watchdog":
+            ax.watchdog_enabled = bool(number)
+            ax.last_feed = time.monotonic()
+        else:
+            ax.setpoint = number
+        return []
+
+
+class WinchTwin:
+    """One served :class:`OdriveEmulator` per board of ``cfg``: the winch side of the digital twin.
+
+    Rope lengths are (n,) m reeled in relative to the motor positions when the twin starts; the robot is taken
+    to be at Pos0 then, so they match the client's lengths after it homes there. max_speed: turns/s (None:
+    setpoints are reached at once); initial_units: (n,) motor positions at start; tcp_ports: one per board (None: any
+    free ports).
+    """
+
+    def __init__(
+        self,
+        cfg: Winches,
+        transport: Transport = "tcp",
+        max_speed: float | None = None,
+        initial_units: list[float] | None = None,
+        tcp_ports: list[int] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        start = np.zeros(len(cfg.ropes)) if initial_units is None else np.asarray(initial_units, dtype=float)
+        positions = [[0.0, 0.0] for _ in cfg.boards]
+        for rope, u in zip(cfg.ropes, start):
+            positions[rope.board][rope.axis] = float(u)
+        self._start_units = start
+        self.emulators = [OdriveEmulator(max_speed=max_speed, initial_positions=tuple(p)) for p in positions]
+        self.ports: list[ServedPort] = []
+        try:
+            for i, emulator in enumerate(self.emulators):
+                tcp_port = 0 if tcp_ports is None else tcp_ports[i]
+                self.ports.append(ServedPort(emulator.handle, transport, name=f"odrive board {i}", tcp_port=tcp_port))
+        except OSError:
+            self.close()
+            raise
+
+    @property
+    def urls(self) -> list[str]:
+        return [p.url for p in self.ports]
+
+    def client_config(self) -> Winches:
+        """``cfg`` with every board's url pointing at its served emulator."""
+        boards = [OdriveBoardConfig(**{**b.model_dump(), "url": url}) for b, url in zip(self.cfg.boards, self.urls)]
+        return self.cfg.model_copy(update={"boards": boards})
+
+    def _units(self, read) -> np.ndarray:
+        return np.array([read(self.emulators[r.board], r.axis) for r in self.cfg.ropes])
+
+    def rope_setpoints(self) -> np.ndarray:
+        """(n,) m reeled in as commanded (the axes' position setpoints)."""
+        return units_to_rope(self.cfg, self._units(OdriveEmulator.setpoint) - self._start_units)
+
+    def rope_positions(self) -> np.ndarray:
+        """(n,) m reeled in where the motors are (setpoints followed at max_speed; frozen while an axis is idle)."""
+        return units_to_rope(self.cfg, self._units(OdriveEmulator.position) - self._start_units)
+
+    def closed_loop(self) -> np.ndarray:
+        """(n,) bool: each rope's axis is in closed-loop control (False: idle, e.g. before enable or after a fault)."""
+        return np.array([self.emulators[r.board].closed_loop(r.axis) for r in self.cfg.ropes])
+
+    def emulator_of(self, rope: int) -> tuple[OdriveEmulator, int]:
+        """The emulator and axis that wind ``rope`` (for fault injection on one rope)."""
+        r = self.cfg.ropes[rope]
+        return self.emulators[r.board], r.axis
+
+    def close(self) -> None:
+        for port in self.ports:
+            port.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
