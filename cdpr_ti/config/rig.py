@@ -1,0 +1,150 @@
+"""The ``rig`` section: driving a real robot (or its digital twin) with a trained agent.
+
+Devices (``winches``, ``daq``, ``camera``) are described in :mod:`cdpr_ti.config.rig_devices` and
+:mod:`cdpr_ti.config.camera`; this module adds the control loop, the safety limits, the logs and the twin.
+Every limit left at None takes its value from the ``mechanism`` and ``environment`` sections, so the rig stops
+exactly where a drive of ``cdpr-ti evaluate`` stops. Units: s, m, rad, N.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import Field, field_serializer, model_validator
+
+from cdpr_ti.config.camera import Camera
+from cdpr_ti.config.rig_devices import TensionDaqConfig, Winches
+from cdpr_ti.config.schema import NonNegative, Positive, Section, Vec6
+
+
+class RigLoop(Section):
+    """The control loop: one observation -> agent -> compensator -> safety -> setpoints cycle per period."""
+
+    period: Positive | None = Field(None, description="Control period Ts, s (None: environment.control_period, as trained).")
+    steps: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="Control steps of a drive (None: environment.episode_duration / Ts, as `cdpr-ti evaluate`)."
+    )
+    max_overruns: Annotated[int, Field(ge=1, le=1000)] = Field(
+        3, description="A period whose work runs past the next deadline is an overrun: the missed deadlines are skipped "
+        "(never run late back to back) and counted; this many overruns in a row are a fault (controlled stop)."
+    )
+    align_to_pose: bool = Field(
+        True, description="Start the deadlines pose_offset after a pose sample's capture time, so that a pose source "
+        "sampling once per period (the twin) is read just after each sample."
+    )
+    pose_offset: NonNegative = Field(0.005, description="Delay of each deadline after the pose sample (align_to_pose), s.")
+    errors_every: Annotated[int, Field(ge=0)] = Field(
+        20, description="Read the winches' axis error registers every this many periods (0: never; costs ~4 ms)."
+    )
+
+
+class RigSafety(Section):
+    """When the loop makes a controlled stop (hold the ropes, latch the fault, log why)."""
+
+    tension_min: NonNegative | None = Field(None, description="Stop below this tension, N (None: mechanism.tension_min).")
+    tension_max: Positive | None = Field(None, description="Stop above this tension, N (None: mechanism.tension_max).")
+    pose_bounds: Vec6 | None = Field(
+        None, description="Stop outside mechanism.initial_pose +- this, m and rad (None: mechanism.pose_bounds)."
+    )
+    stale_periods: Positive = Field(
+        2.0, description="Stop when a tension or pose reading is older than this many periods (camera pose: "
+        "camera.max_pose_age instead)."
+    )
+    tracking_tolerance: Positive = Field(
+        0.005, description="Stop when a winch's encoder is farther than this from its previous setpoint, m."
+    )
+    stop_file: str = Field("rig.stop", description="`cdpr-ti rig stop` creates this file; a drive that sees it stops.")
+    latch_file: str = Field(
+        "rig.fault", description="A fault is latched in this file (JSON: reason, time, run); no drive starts while it "
+        "exists (`cdpr-ti rig reset` removes it and the stop file)."
+    )
+
+
+class RigLogging(Section):
+    """What every drive writes into its run folder."""
+
+    folder: str = Field("rig_runs", description="Parent of the run folders (one per drive, named by time).")
+    rerun: bool = Field(True, description="Write drive.rrd, a Rerun recording with the layout of `cdpr-ti evaluate`.")
+
+
+class TwinFault(Section):
+    """One fault the twin injects, ``after`` control periods of driving (ticks with the winches in closed loop)."""
+
+    kind: Literal[
+        "none", "tension_spike", "winch_checksum", "winch_drop_replies", "winch_silent",
+        "daq_timeout", "daq_checksum", "daq_exception", "daq_silent", "pose_lost", "pose_jump",
+    ] = Field("none", description="What goes wrong: 'none' or a fault of a device or of the pose.")
+    after: Annotated[int, Field(ge=0)] = Field(20, description="Twin ticks of driving before the fault starts.")
+    board: Annotated[int, Field(ge=0)] = Field(0, description="Winch board of the winch_* faults.")
+    channel: Annotated[int, Field(ge=0)] = Field(0, description="DAQ channel of tension_spike.")
+    magnitude: float = Field(
+        200.0, description="tension_spike: N added to the channel; pose_jump: m added to the measured x."
+    )
+
+
+class Twin(Section):
+    """The digital twin (`cdpr-ti rig twin`): one simulated robot behind emulated devices on real ports."""
+
+    seed: int = Field(0, description="Seed of the hidden anchors, drawn in the d_rnd cube like evaluation robots.")
+    robots: Annotated[int, Field(ge=1, le=65536)] = Field(
+        1, description="The anchors are robot `robot` of `robots` drawn with `seed` (robots=evaluation.robots and "
+        "seed=evaluation.seed give the robots of `cdpr-ti evaluate`)."
+    )
+    robot: Annotated[int, Field(ge=0)] = Field(0, description="Index of the twin's robot among those drawn.")
+    anchors_file: str | None = Field(
+        None, description="Write the hidden anchors here (JSON; for comparisons, never read by the driver). None: not written."
+    )
+    transport: Literal["pty", "tcp"] = Field("tcp", description="Serve the devices on pseudo-terminals or socket:// ports.")
+    port: Annotated[int, Field(ge=0, le=65535)] = Field(
+        0, description="First TCP port: winch boards on port..port+3, DAQ next, pose server next (0: any free ports)."
+    )
+    tension_noise: NonNegative = Field(0.0, description="Std of the Gaussian noise on each tension reading, N.")
+    tension_bias: float = Field(0.0, description="Load-cell zero offset added to every reading, N (the tare removes it).")
+    pose_noise: NonNegative = Field(0.0, description="Std of the Gaussian noise on the measured position, m.")
+    angle_noise: NonNegative = Field(0.0, description="Std of the Gaussian noise on the measured angles, rad.")
+    pose_latency: NonNegative = Field(0.0, description="Delay from sampling a pose to serving it, s.")
+    tension_latency: NonNegative = Field(0.0, description="Delay from sampling tensions to serving them, s.")
+    noise_seed: int = Field(1, description="Seed of the sensor noise.")
+    winch_speed: Positive | None = Field(
+        None, description="Motor speed limit of the emulated axes, turns/s (None: a setpoint is reached at once)."
+    )
+    fault: TwinFault = Field(default_factory=TwinFault)
+
+
+class Rig(Section):
+    """A rig: its devices, the control loop, the safety limits, the logs and the digital twin."""
+
+    winches: Winches = Field(default_factory=Winches)
+    daq: TensionDaqConfig = Field(default_factory=TensionDaqConfig)
+    pose_source: Literal["twin", "camera"] = Field(
+        "twin", description="Where the platform pose comes from: the twin's pose server or the camera (rig.camera)."
+    )
+    pose_url: str | None = Field(
+        None, description="The twin's pose server, tcp://127.0.0.1:PORT (pose_source = 'twin'). None: not set."
+    )
+    camera: Camera = Field(default_factory=Camera)
+    loop: RigLoop = Field(default_factory=RigLoop)
+    safety: RigSafety = Field(default_factory=RigSafety)
+    logging: RigLogging = Field(default_factory=RigLogging)
+    twin: Twin = Field(default_factory=Twin)
+
+    # The winch boards and ropes are lists of tables. They are written as tables keyed by index
+    # ([rig.winches.boards.0], also `--set rig.winches.boards.0.url=...`), which the one TOML writer of the
+    # configuration (cdpr_ti.config.loader.to_toml) handles; arrays of tables ([[rig.winches.boards]]) read too.
+    @model_validator(mode="before")
+    @classmethod
+    def _indexed_tables_to_lists(cls, data: Any) -> Any:
+        winches = data.get("winches") if isinstance(data, dict) else None
+        if isinstance(winches, dict):
+            for name in ("boards", "ropes"):
+                table = winches.get(name)
+                if isinstance(table, dict) and all(str(k).isdigit() for k in table):
+                    winches[name] = [table[k] for k in sorted(table, key=int)]
+        return data
+
+    @field_serializer("winches")
+    def _lists_as_indexed_tables(self, winches: Winches) -> dict:
+        dumped = winches.model_dump()
+        for name in ("boards", "ropes"):
+            dumped[name] = {str(i): item for i, item in enumerate(dumped[name])}
+        return dumped

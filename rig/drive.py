@@ -1,0 +1,166 @@
+"""The rig applications behind ``cdpr-ti rig check | tare | drive``: devices from the configuration, one drive of an
+agent through :class:`rig.loop.RigDriver` into a run folder."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cdpr_ti.apps.drive_quality import drive_config, quality
+from cdpr_ti.apps.evaluate import agent_config
+from cdpr_ti.config import Config
+from rig.errors import RigError
+from rig.log import RunLog, rig_evaluation, timing_summary, write_results
+from rig.loop import (
+    STAGES,
+    DriveResult,
+    RigDriver,
+    loop_period,
+    open_pose_source,
+    zero_tension_program,
+)
+from rig.modbus_daq import TensionDaq
+from rig.odrive import WinchGroup
+
+
+def unset_ports(cfg: Config) -> list[tuple[str, str]]:
+    """(field, message) for every device port the configuration leaves unset."""
+    rig = cfg.rig
+    problems = [(f"rig.winches.boards[{i}].url", "the serial port of this ODrive board is not set")
+                for i, b in enumerate(rig.winches.boards) if b.url is None]
+    if rig.daq.url is None:
+        problems.append(("rig.daq.url", "the serial port of the tension DAQ is not set"))
+    if rig.pose_source == "twin" and rig.pose_url is None:
+        problems.append(("rig.pose_url", "the pose server is not set (tcp://127.0.0.1:PORT; `cdpr-ti rig twin` prints it)"))
+    if rig.pose_source == "camera" and not rig.camera.source:
+        problems.append(("rig.camera.source", "the camera is not set"))
+    return problems
+
+
+def check_devices(cfg: Config) -> list[tuple[str, str, str]]:
+    """Probe every device: (device, status 'ok' | 'FAILED', what it said)."""
+    rows: list[tuple[str, str, str]] = []
+    winches = WinchGroup(cfg.rig.winches)
+    for i, board in enumerate(winches.boards):
+        try:
+            board.open()
+            info = board.info()
+            rows.append((f"winch board {i} ({board.url})", "ok", ", ".join(f"{k} {v}" for k, v in info.items())))
+        except RigError as e:
+            rows.append((f"winch board {i} ({board.url})", "FAILED", str(e)))
+        finally:
+            board.close()
+    daq = TensionDaq(cfg.rig.daq)
+    try:
+        daq.open()
+        info = daq.probe()
+        rows.append((f"tension DAQ ({cfg.rig.daq.url})", "ok", ", ".join(f"{k} {v}" for k, v in info.items() if k != "url")))
+    except RigError as e:
+        rows.append((f"tension DAQ ({cfg.rig.daq.url})", "FAILED", str(e)))
+    finally:
+        daq.close()
+    pose = open_pose_source(cfg)
+    try:
+        pose.open()
+        deadline = time.monotonic() + 1.0
+        while (sample := pose.latest()) is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if sample is None:
+            rows.append((f"pose ({cfg.rig.pose_source})", "FAILED", "opened, but no pose within 1 s"))
+        else:
+            age = (time.monotonic() - sample.t_capture) * 1e3
+            rows.append((f"pose ({cfg.rig.pose_source})", "ok",
+                         "pose " + " ".join(f"{v:.4f}" for v in sample.pose) + f", {age:.0f} ms old"))
+    except RigError as e:
+        rows.append((f"pose ({cfg.rig.pose_source})", "FAILED", str(e)))
+    finally:
+        pose.close()
+    return rows
+
+
+def tare(cfg: Config) -> np.ndarray:
+    """The zero-tension program alone (winches idle): (n,) offsets, N."""
+    winches, daq = WinchGroup(cfg.rig.winches), TensionDaq(cfg.rig.daq)
+    try:
+        winches.open()
+        daq.open()
+        return zero_tension_program(winches, daq, 2 * loop_period(cfg))
+    finally:
+        daq.close()
+        winches.close()
+
+
+def drive_settings(rig_cfg: Config, agent) -> Config:
+    """The agent's environment (observation, target, action bound) on the rig's robot, limits and devices, with
+    the drive-mode constraints and compensator of ``cdpr-ti evaluate``."""
+    acfg = agent_config(rig_cfg, agent).model_copy(update={"rig": rig_cfg.rig})
+    return drive_config(acfg, rig_cfg.evaluation.compensator)
+
+
+@dataclass
+class Outcome:
+    folder: Path
+    result: DriveResult
+    summary: dict
+    written: list[Path]
+
+
+def run_folder(cfg: Config, out: str | Path | None) -> Path:
+    """``out`` or rig.logging.folder/<UTC time>."""
+    return Path(out) if out is not None else Path(cfg.rig.logging.folder) / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+
+
+def drive_agent(cfg: Config, agent, label: str, folder: Path, dry_run: bool = False, steps: int | None = None,
+                on_period: Callable[[dict], None] | None = None) -> Outcome:
+    """One drive of ``agent`` with ``cfg`` (already :func:`drive_settings`) into ``folder``: connect, release the
+    winches and tare, enable and home at Pos0, drive, stop; then the trajectory, summary and recording."""
+    log = RunLog(folder, cfg)
+    recorder = log if on_period is None else _Forwarding(log, on_period)
+    driver = RigDriver(cfg, WinchGroup(cfg.rig.winches), TensionDaq(cfg.rig.daq), open_pose_source(cfg), recorder,
+                       dry_run=dry_run)
+    start = time.perf_counter()
+    try:
+        driver.connect()
+        driver.tare()
+        driver.make_ready()
+        result = driver.drive(agent, steps)
+    except RigError as e:
+        log.event("error", state=driver.safety.state.value, reason=str(e))
+        raise
+    finally:
+        driver.close()
+        log.close()
+    target = np.asarray(cfg.environment.target, dtype=float)
+    summary = {
+        "label": label, "dry_run": dry_run, "state": result.state.value,
+        "stop": None if result.fault is None else {"kind": result.fault.kind, "reason": result.fault.reason,
+                                                   "period": result.fault.period},
+        "points": int(result.drives.valid[0].sum()), "steps": result.drives.max_steps,
+        "quality": quality(result.drives, target),
+        "skipped_deadlines": result.skipped, "overruns": result.overruns,
+        "timing": timing_summary(result.timings, result.lateness, loop_period(cfg), STAGES),
+    }
+    evaluation = rig_evaluation(cfg, result.drives, label, time.perf_counter() - start)
+    written = write_results(folder, cfg, evaluation, summary, cfg.rig.logging.rerun)
+    return Outcome(folder, result, summary, written)
+
+
+class _Forwarding:
+    """A recorder that also hands every period to a callback (progress display)."""
+
+    def __init__(self, log: RunLog, on_period: Callable[[dict], None]):
+        self.log, self.on_period = log, on_period
+
+    def period(self, record: dict) -> None:
+        self.log.period(record)
+        self.on_period(record)
+
+    def device(self, what: str, **data) -> None:
+        self.log.device(what, **data)
+
+    def event(self, what: str, **data) -> None:
+        self.log.event(what, **data)

@@ -1,0 +1,448 @@
+"""The rig's control loop: every Ts read the sensors, build the training observation, run the agent, add the tension
+compensator, check safety and send the winch setpoints.
+
+Timing: :class:`DeadlineScheduler` keeps absolute deadlines t0 + k Ts on ``time.monotonic()`` (no drift) and sleeps
+until each. Overrun policy: a period whose work runs past the next deadline skips the deadlines it missed (the
+loop never runs late periods back to back; the winches hold their setpoint meanwhile), counts them, and
+``rig.loop.max_overruns`` overruns in a row are a fault (a controlled stop).
+
+Points: point k is what period k measured (pose, tensions) with the rope command d_k sent before it (the sum of the
+commands of periods 0..k-1), exactly as point k of ``cdpr-ti evaluate``'s drives; period k then commands
+d_{k+1} = d_k + action * action_bound + compensator. A drive has Tf/Ts commands and Tf/Ts + 1 points, and stops at the
+first point that breaks a drive constraint, like the drives evaluation scores.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from cdpr_ti.apps.drive_quality import Drives
+from cdpr_ti.config import Config
+from cdpr_ti.envs.observation import ObservationBuilder
+from cdpr_ti.envs.task import compensator_active, compensator_command
+from rig.errors import RigError
+from rig.pose import PoseSource
+from rig.safety import Fault, Limits, SafetyMonitor, State
+
+STAGES = ("sensors", "observation", "agent", "command")
+
+
+class Overrun(RigError):
+    """The loop overran too many periods in a row."""
+
+
+class DeadlineScheduler:
+    """Absolute deadlines ``t0 + k * period`` on ``time.monotonic()``; see the module docstring for overruns."""
+
+    def __init__(self, period: float, max_overruns: int | None, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
+        self.period = period
+        self.max_overruns = max_overruns
+        self.clock, self.sleep = clock, sleep
+        self.t0 = 0.0
+        self.index = -1
+        self.skipped = 0
+        self.overruns = 0
+        self.consecutive = 0
+
+    def start(self, t0: float) -> None:
+        """Deadline 0 is at ``t0`` (s, monotonic)."""
+        self.t0, self.index, self.skipped, self.overruns, self.consecutive = t0, -1, 0, 0, 0
+
+    def deadline(self, index: int) -> float:
+        return self.t0 + index * self.period
+
+    def wait(self) -> tuple[int, float]:
+        """Sleep until the next deadline not yet missed; returns (its index, lateness of the wake-up in s).
+
+        Raises :class:`Overrun` after ``max_overruns`` overrunning periods in a row (None: never)."""
+        now = self.clock()
+        following = self.index + 1
+        if self.index >= 0 and now > self.deadline(following):
+            missed = int((now - self.t0) // self.period) + 1 - following
+            self.skipped += missed
+            self.overruns += 1
+            self.consecutive += 1
+            following += missed
+            if self.max_overruns is not None and self.consecutive >= self.max_overruns:
+                raise Overrun(f"the loop overran {self.consecutive} periods in a row "
+                              f"({self.skipped} deadlines of {self.period * 1e3:g} ms skipped so far)")
+        else:
+            self.consecutive = 0
+        self.index = following
+        target = self.deadline(following)
+        while (left := target - self.clock()) > 0:
+            self.sleep(left)
+        return following, self.clock() - target
+
+
+class Winches(Protocol):
+    """What the loop needs of the winch drives (:class:`rig.odrive.WinchGroup`)."""
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def enable(self) -> None: ...
+    def disable(self) -> None: ...
+    def home(self) -> None: ...
+    def arm_watchdog(self) -> None: ...
+    def disarm_watchdog(self) -> None: ...
+    def command(self, reeled_in) -> None: ...
+    def feedback(self) -> np.ndarray: ...
+    def hold(self) -> np.ndarray: ...
+    def check_errors(self) -> None: ...
+
+
+class Daq(Protocol):
+    """What the loop needs of the tension DAQ (:class:`rig.modbus_daq.TensionDaq`)."""
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    @property
+    def offsets(self) -> np.ndarray: ...
+    def read(self) -> np.ndarray: ...
+    def tare(self, samples: int | None = None) -> np.ndarray: ...
+
+
+class Policy(Protocol):
+    def act(self, observations: np.ndarray) -> np.ndarray: ...
+
+
+class Recorder(Protocol):
+    """Where the loop reports (:class:`rig.log.RunLog`)."""
+
+    def period(self, record: dict) -> None: ...
+    def device(self, what: str, **data) -> None: ...
+    def event(self, what: str, **data) -> None: ...
+
+
+class OperatorStop:
+    """An operator's stop: SIGINT (Ctrl-C), SIGTERM or the stop file, checked once per period."""
+
+    def __init__(self, stop_file: str | Path | None):
+        self.stop_file = None if stop_file is None else Path(stop_file)
+        self.signal_name: str | None = None
+        self._previous: dict[int, object] = {}
+
+    def install(self) -> None:
+        """Catch SIGINT and SIGTERM (main thread only) until :meth:`uninstall`."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._previous[sig] = signal.signal(sig, self._catch)
+
+    def uninstall(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+    def _catch(self, signum, frame) -> None:
+        self.signal_name = signal.Signals(signum).name
+
+    def reason(self) -> str | None:
+        if self.signal_name is not None:
+            return f"operator stop ({self.signal_name})"
+        if self.stop_file is not None and self.stop_file.exists():
+            return f"operator stop (stop file {self.stop_file})"
+        return None
+
+
+@dataclass
+class DriveResult:
+    """One drive: its points as a one-robot :class:`Drives` (anchors unknown: NaN), why it stopped, its timing.
+
+    timings (P, 4) s per executed period and stage (:data:`STAGES`); lateness (P,) s of each wake-up after its
+    deadline; skipped: deadlines skipped by overruns; periods: P.
+    """
+
+    drives: Drives
+    fault: Fault | None
+    state: State
+    dry_run: bool
+    timings: np.ndarray
+    lateness: np.ndarray
+    skipped: int
+    overruns: int
+    t0: float  # deadline 0, monotonic s
+    actions: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def periods(self) -> int:
+        return len(self.lateness)
+
+
+def loop_period(cfg: Config) -> float:
+    return cfg.rig.loop.period or cfg.environment.control_period
+
+
+class RigDriver:
+    """Drives one rig with one policy through the safety state machine.
+
+    Use: connect() -> tare() -> make_ready() -> drive(policy) -> close(). ``dry_run``: sensors are read and the agent
+    runs, but no setpoint ever reaches the winches (they hold where they were enabled; no watchdog is armed).
+    """
+
+    def __init__(self, cfg: Config, winches: Winches, daq: Daq, pose: PoseSource, recorder: Recorder,
+                 dry_run: bool = False, stop: OperatorStop | None = None):
+        self.cfg = cfg
+        self.winches, self.daq, self.pose = winches, daq, pose
+        self.recorder = recorder
+        self.dry_run = dry_run
+        self.period = loop_period(cfg)
+        self.limits = Limits.from_config(cfg, self.period)
+        self.safety = SafetyMonitor(cfg.rig.safety.latch_file)
+        self.stop = stop or OperatorStop(cfg.rig.safety.stop_file)
+        self.n = cfg.mechanism.num_cables
+        self.sent: np.ndarray | None = None  # the last setpoint sent to the winches, (n,) m
+        self.t_ready = 0.0  # monotonic s when the winches took hold
+
+    # -- states before driving ------------------------------------------------------------------
+    def connect(self) -> None:
+        """Open every device (disconnected -> connected)."""
+        if (latched := self.safety.latched()) is not None:
+            raise RigError(f"a fault is latched ({latched.reason}); reset it first (cdpr-ti rig reset)")
+        if (why := self.stop.reason()) is not None:
+            raise RigError(f"{why} is pending; clear it first (cdpr-ti rig reset)")
+        for name, device in (("winches", self.winches), ("tension DAQ", self.daq), ("pose source", self.pose)):
+            device.open()
+            self.recorder.device(f"opened {name}")
+        self.safety.to(State.CONNECTED)
+        self.recorder.event("state", state="connected")
+
+    def tare(self) -> np.ndarray:
+        """The zero-tension program with the winches idle (ropes unloaded): connected -> tared. Returns offsets, N."""
+        offsets = zero_tension_program(self.winches, self.daq, 2 * self.period)
+        self.recorder.device("tare", offsets=offsets.tolist())
+        self.safety.to(State.TARED)
+        self.recorder.event("state", state="tared", offsets=offsets.tolist())
+        return offsets
+
+    def make_ready(self) -> None:
+        """Winches in closed loop holding where they are (also in a dry run: it only never sends a setpoint),
+        lengths zeroed at Pos0: tared -> ready."""
+        self.winches.enable()
+        self.recorder.device("winches enabled (closed loop, holding)")
+        self.winches.home()
+        self.t_ready = time.monotonic()
+        self.sent = np.zeros(self.n)
+        self.recorder.device("winches homed: current lengths are d = 0")
+        self.safety.to(State.READY)
+        self.recorder.event("state", state="ready")
+
+    def close(self) -> None:
+        for device in (self.pose, self.daq, self.winches):
+            try:
+                device.close()
+            except RigError:
+                pass
+        self.safety.to(State.DISCONNECTED)
+
+    # -- driving ----------------------------------------------------------------------------------
+    def _start_time(self) -> float:
+        """Deadline 0: pose_offset after the newest pose sample (rig.loop.align_to_pose), else now."""
+        loop = self.cfg.rig.loop
+        now = time.monotonic()
+        if not loop.align_to_pose:
+            return now
+        first = self.pose.latest()
+        deadline = now + 4.0 * self.period
+        while (first is None or first.t_capture <= self.t_ready) and time.monotonic() < deadline:
+            time.sleep(self.period / 20)  # the first period reads what was measured after the winches took hold
+            first = self.pose.latest()
+        if first is None:
+            return now
+        now = time.monotonic()
+        t0 = first.t_capture + loop.pose_offset
+        while t0 < now:
+            t0 += self.period
+        return t0
+
+    def _read_sensors(self, k: int) -> tuple[np.ndarray, np.ndarray | None, float | None, float, np.ndarray]:
+        """(tension (n,) N, pose (6,) or None, pose age s or None, tension age s, winch feedback (n,) m).
+
+        Ages are taken when the readings are used: since the DAQ's reply, since the pose's capture."""
+        tension = self.daq.read()
+        answered = time.monotonic()
+        feedback = self.winches.feedback()
+        every = self.cfg.rig.loop.errors_every
+        if every and k % every == every - 1:
+            self.winches.check_errors()
+        sample = self.pose.latest()
+        now = time.monotonic()
+        pose_age = None if sample is None else now - sample.t_capture
+        pose = None if sample is None else np.asarray(sample.pose, dtype=float)
+        self.recorder.device("read", k=k, t_daq=answered, daq_raw_N=(tension + self.daq.offsets).tolist(),
+                             encoders_m=feedback.tolist(), pose_t_capture=None if sample is None else sample.t_capture)
+        return tension, pose, pose_age, now - answered, feedback
+
+    def _problem(self, tension, pose, tension_age, pose_age, feedback) -> tuple[str, str] | None:
+        """(kind, reason) of the first safety check a point fails: stale data, a drive constraint, winch tracking."""
+        if (why := self.limits.staleness(tension_age, pose_age)) is not None:
+            return "stale", why
+        if (why := self.limits.constraint_violation(tension, pose)) is not None:
+            return "limit", why
+        if not self.dry_run and (why := self.limits.tracking(feedback, self.sent)) is not None:
+            return "tracking", why
+        return None
+
+    def drive(self, policy: Policy, steps: int | None = None) -> DriveResult:
+        """Drive from Pos0 for ``steps`` commands (default rig.loop.steps or Tf/Ts); ready -> holding or fault."""
+        cfg, n = self.cfg, self.n
+        T = steps or cfg.rig.loop.steps or cfg.environment.max_steps
+        self.safety.to(State.DRIVING)
+        self.recorder.event("state", state="driving", steps=T, dry_run=self.dry_run)
+        poses = np.full((1, T + 1, 6), np.nan)
+        tensions = np.full((1, T + 1, n), np.nan)
+        ropes = np.full((1, T + 1, n), np.nan)
+        valid = np.zeros((1, T + 1), dtype=bool)
+        actions = np.full((T, n), np.nan)
+        timings, lateness = [], []
+        builder = ObservationBuilder(cfg, 1)
+        bound = cfg.environment.action_bound
+        compensate = compensator_active(cfg)
+        d = np.zeros(n)
+        last_action = np.zeros(n)
+        scheduler = DeadlineScheduler(self.period, cfg.rig.loop.max_overruns)
+        fault: Fault | None = None
+        t0 = self._start_time()
+        if not self.dry_run:  # armed just before the first setpoint, which then comes within about one period
+            self.winches.arm_watchdog()
+        scheduler.start(t0)
+        self.stop.install()
+        k = 0
+        try:
+            for k in range(T + 1):
+                try:
+                    _, late = scheduler.wait()
+                except Overrun as e:
+                    fault = self.safety.trip("overrun", str(e), k)
+                    break
+                t_start = time.monotonic()
+                lateness.append(late)
+                stage = dict.fromkeys(STAGES, 0.0)
+                if (why := self.stop.reason()) is not None:
+                    fault = self.safety.trip("operator", why, k)
+                    break
+                try:
+                    tension, pose, pose_age, tension_age, feedback = self._read_sensors(k)
+                except RigError as e:
+                    fault = self.safety.trip("device", str(e), k)
+                    break
+                t_sensed = time.monotonic()
+                stage["sensors"] = t_sensed - t_start
+                record = {"k": k, "t": t_start - scheduler.t0, "late": late, "tension": tension.tolist(),
+                          "tension_age": tension_age, "pose": None if pose is None else pose.tolist(),
+                          "pose_age": pose_age, "feedback": feedback.tolist(), "rope_command": d.tolist()}
+                tensions[0, k], ropes[0, k] = tension, d
+                if pose is not None:
+                    poses[0, k] = pose
+                problem = self._problem(tension, pose, tension_age, pose_age, feedback)
+                if problem is not None:
+                    fault = self.safety.trip(*problem, k)
+                    record["valid"] = False
+                    self.recorder.period(record)
+                    break
+                valid[0, k] = True
+                record["valid"] = True
+                if k == T:
+                    self.recorder.period(record)
+                    break
+                frame = builder.frame(pose[None], tension[None], d[None], last_action[None])
+                builder.reset(frame) if k == 0 else builder.push(frame)
+                obs = builder.observation()
+                t_obs = time.monotonic()
+                action = np.clip(np.asarray(policy.act(obs), dtype=float).reshape(n), -1.0, 1.0)
+                t_agent = time.monotonic()
+                delta = action * bound
+                if compensate:
+                    delta = delta + compensator_command(cfg, tension[None])[0]
+                d = d + delta
+                actions[k], last_action = action, action
+                if not self.dry_run:
+                    try:
+                        self.winches.command(d)
+                    except RigError as e:
+                        fault = self.safety.trip("device", str(e), k)
+                        self.recorder.period(record)
+                        break
+                    self.sent = d.copy()
+                    self.recorder.device("setpoints", k=k, rope_m=self.sent.tolist())
+                t_end = time.monotonic()
+                stage.update(observation=t_obs - t_sensed, agent=t_agent - t_obs, command=t_end - t_agent)
+                record.update(action=action.tolist(), command=d.tolist(), timing=stage)
+                timings.append([stage[s] for s in STAGES])
+                self.recorder.period(record)
+        except BaseException as e:  # a crash of the loop itself (a bug, an interrupt outside the handler): stop too
+            fault = self.safety.trip("error", f"{type(e).__name__}: {e}", k)
+            raise
+        finally:
+            self.stop.uninstall()
+            self._controlled_stop(fault)
+        drives = Drives(poses, tensions, ropes, valid, np.full((1, n, 3), np.nan))
+        return DriveResult(drives, fault, self.safety.state, self.dry_run, np.asarray(timings).reshape(-1, len(STAGES)),
+                           np.asarray(lateness), scheduler.skipped, scheduler.overruns, scheduler.t0, actions)
+
+    def _controlled_stop(self, fault: Fault | None) -> None:
+        """Hold the ropes where the encoders are (or at the last setpoint if they do not answer), log why."""
+        if fault is None and self.safety.state is State.DRIVING:
+            self.safety.to(State.HOLDING)
+        if not self.dry_run:
+            try:
+                held = self.winches.hold()
+                self.recorder.device("hold", lengths=held.tolist())
+            except (RigError, ValueError) as e:
+                self.recorder.device("hold from the encoders failed; holding the last setpoint", error=str(e))
+                try:
+                    self.winches.command(self.sent)
+                except RigError as again:
+                    self.recorder.device("hold command failed", error=str(again))
+            try:
+                self.winches.disarm_watchdog()
+            except RigError as e:
+                self.recorder.device("could not disarm the watchdog", error=str(e))
+        self.recorder.event("stop", state=self.safety.state.value, **({} if fault is None else
+                            {"kind": fault.kind, "reason": fault.reason, "period": fault.period}))
+
+
+def zero_tension_program(winches: Winches, daq: Daq, settle: float) -> np.ndarray:
+    """Put the winches idle (the ropes unload), wait ``settle`` s for the readings to show it, tare the DAQ;
+    returns the offsets, (n,) N."""
+    winches.disable()
+    time.sleep(settle)
+    return daq.tare()
+
+
+def open_pose_source(cfg: Config) -> PoseSource:
+    """The configured pose source (rig.pose_source): the twin's pose server or the camera."""
+    if cfg.rig.pose_source == "camera":
+        from rig.camera import CameraPoseSource
+
+        return CameraPoseSource(cfg.rig.camera)
+    from rig.twin_pose import TwinPoseSource
+
+    return TwinPoseSource(cfg.rig.pose_url)
+
+
+def stop_file_request(cfg: Config) -> Path:
+    """Create the stop file (``cdpr-ti rig stop``); a running drive stops at its next period."""
+    path = Path(cfg.rig.safety.stop_file)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"stop requested at {time.strftime('%Y-%m-%d %H:%M:%S')} by pid {os.getpid()}\n")
+    return path
+
+
+def clear_stop(cfg: Config) -> list[Path]:
+    """``cdpr-ti rig reset``: remove the stop file and the fault latch; returns what was removed."""
+    removed = []
+    for name in (cfg.rig.safety.stop_file, cfg.rig.safety.latch_file):
+        path = Path(name)
+        if path.exists():
+            path.unlink()
+            removed.append(path)
+    return removed
+

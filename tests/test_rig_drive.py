@@ -1,0 +1,251 @@
+"""Every fault injected in the digital twin ends in a controlled stop within one control period, with the reason
+in the log and the trajectory file complete up to the fault; operator stops (stop file, SIGINT, SIGTERM); the
+`cdpr-ti rig` commands. Real device clients over pseudo-terminals, the twin on threads of this process."""
+
+import json
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+from conftest import fixed_policy
+from test_rig_loop import N, ZeroPolicy, drive_twin, rig_config
+from typer.testing import CliRunner
+
+from cdpr_ti.agent.policy import CONFIG_FILE, POLICY_FILE, Agent
+from cdpr_ti.apps.evaluate import load_trajectories
+from cdpr_ti.config import to_toml
+from cdpr_ti.envs.observation import ObservationBuilder
+from rig.errors import RigError
+from rig.log import EVENTS, PERIODS, TRAJECTORY
+from rig.safety import State
+from rig.twin import Twin
+
+AFTER = 8  # twin ticks of driving before the fault
+PERIOD = 0.025  # s, the paper's Ts
+
+
+def events(folder):
+    return [json.loads(line) for line in (folder / EVENTS).read_text().splitlines()]
+
+
+def assert_controlled_stop(outcome, twin, kind, reason):
+    """The stop: its kind and reason, in the result and the event log; at most one period after the fault
+    appeared; the trajectory file valid up to the stop and nothing after it; the ropes held."""
+    result, folder = outcome.result, outcome.folder
+    assert result.state is State.FAULT and result.fault.kind == kind, result.fault
+    assert reason in result.fault.reason
+    stop = events(folder)[-1]
+    assert stop["what"] == "stop" and stop["kind"] == kind and reason in stop["reason"]
+    if twin is not None and twin.fault_injected_at is not None:
+        first_period_after = int(np.ceil((twin.fault_injected_at - result.t0) / PERIOD))
+        assert result.fault.period - first_period_after <= 1, (result.fault.period, first_period_after)
+    _, [(_, saved)] = load_trajectories(folder / TRAJECTORY)
+    k = result.fault.period
+    assert saved.valid[0, :k].all() and not saved.valid[0, k:].any()
+    assert np.isfinite(saved.poses[0, :k]).all() and np.isnan(saved.poses[0, k + 1:]).all()
+    logged = [json.loads(line)["k"] for line in (folder / PERIODS).read_text().splitlines()]
+    assert logged[: k] == list(range(k))  # the incremental log has every period before the stop
+    assert json.loads((folder / "summary.json").read_text())["stop"]["reason"] == result.fault.reason
+    devices = (folder / "devices.jsonl").read_text()
+    assert '"hold' in devices
+
+
+def drive_with_fault(tmp_path, kind, **fault):
+    cfg = rig_config(tmp_path, **{"rig.twin.fault.kind": kind, "rig.twin.fault.after": AFTER,
+                                  **{f"rig.twin.fault.{k}": v for k, v in fault.items()}})
+    return drive_twin(cfg, ZeroPolicy(), tmp_path / "run")
+
+
+def test_tension_spike_above_f_max_stops(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "tension_spike", channel=3, magnitude=200.0)
+    assert_controlled_stop(outcome, twin, "limit", "tension of rope 4")
+    assert "above F_max" in outcome.result.fault.reason
+
+
+def test_winch_checksum_errors_beyond_the_retry_budget_stop(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "winch_checksum", board=1)
+    assert_controlled_stop(outcome, twin, "device", "checksum")
+
+
+def test_dropped_winch_replies_stop(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "winch_drop_replies", board=2)
+    assert_controlled_stop(outcome, twin, "device", "no reply")
+
+
+@pytest.mark.parametrize("kind", ["winch_silent", "daq_silent"])
+def test_a_device_that_stops_answering_stops(tmp_path, kind):
+    outcome, twin = drive_with_fault(tmp_path, kind, board=3)
+    assert_controlled_stop(outcome, twin, "device", "no reply")
+
+
+def test_daq_timeout_stops(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "daq_timeout")
+    assert_controlled_stop(outcome, twin, "device", "no reply")
+
+
+def test_daq_crc_errors_beyond_the_retry_budget_stop(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "daq_checksum")
+    assert_controlled_stop(outcome, twin, "device", "CRC")
+
+
+def test_daq_modbus_exception_stops(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "daq_exception")
+    assert_controlled_stop(outcome, twin, "device", "Modbus exception 4")
+
+
+def test_pose_out_of_bounds_stops(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "pose_jump", magnitude=0.9)
+    assert_controlled_stop(outcome, twin, "limit", "pose x")
+
+
+def test_lost_pose_goes_stale_and_stops(tmp_path):
+    outcome, twin = drive_with_fault(tmp_path, "pose_lost")
+    result = outcome.result
+    assert_controlled_stop(outcome, None, "stale", "pose is stale")
+    # Stale means older than rig.safety.stale_periods (4 here): the stop comes that many periods after the last
+    # sample, or one more.
+    lost_period = int(np.ceil((twin.fault_injected_at - result.t0) / PERIOD))
+    assert 3 <= result.fault.period - lost_period <= 5
+
+
+def test_stop_file_stops_the_drive_and_blocks_the_next_until_reset(tmp_path):
+    cfg = rig_config(tmp_path)
+    twin = Twin(cfg).start()
+
+    def request_stop():
+        while twin.driven < AFTER:
+            time.sleep(0.005)
+        (tmp_path / "rig.stop").write_text("stop")
+        twin.fault_injected_at = time.monotonic()
+
+    threading.Thread(target=request_stop, daemon=True).start()
+    from cdpr_ti.apps.drive_quality import drive_config
+    from rig.drive import drive_agent
+    from rig.loop import clear_stop
+
+    client = drive_config(twin.client_config())
+    try:
+        outcome = drive_agent(client, ZeroPolicy(), "test", tmp_path / "run")
+        assert_controlled_stop(outcome, twin, "operator", "stop file")
+        with pytest.raises(RigError, match="latched"):
+            drive_agent(client, ZeroPolicy(), "test", tmp_path / "run2")
+        assert sorted(p.name for p in clear_stop(client)) == ["rig.fault", "rig.stop"]
+        again = drive_agent(client, ZeroPolicy(), "test", tmp_path / "run3", steps=2)
+        assert again.result.fault is None
+    finally:
+        twin.close()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_drive(tmp_path, signum):
+    cfg = rig_config(tmp_path)
+    twin = Twin(cfg).start()
+
+    def send():
+        while twin.driven < AFTER:
+            time.sleep(0.005)
+        twin.fault_injected_at = time.monotonic()
+        os.kill(os.getpid(), signum)
+
+    threading.Thread(target=send, daemon=True).start()
+    from cdpr_ti.apps.drive_quality import drive_config
+    from rig.drive import drive_agent
+
+    try:
+        outcome = drive_agent(drive_config(twin.client_config()), ZeroPolicy(), "test", tmp_path / "run")
+    finally:
+        twin.close()
+    assert_controlled_stop(outcome, twin, "operator", signal.Signals(signum).name)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the loop's handler is gone again
+
+
+def test_an_overrunning_loop_faults_after_the_configured_overruns(tmp_path):
+    class SlowPolicy:
+        def act(self, obs):
+            time.sleep(0.06)  # more than two periods of work, whatever the machine
+            return np.zeros((len(obs), N))
+
+    cfg = rig_config(tmp_path, **{"rig.loop.max_overruns": 2})
+    outcome, _ = drive_twin(cfg, SlowPolicy(), tmp_path / "run")
+    assert_controlled_stop(outcome, None, "overrun", "2 periods in a row")
+    assert outcome.result.skipped >= 2 * 2
+
+
+# -- the command line ---------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def run_dir(tmp_path):
+    """A run directory with a fixed (untrained) policy: what `cdpr-ti rig drive` loads."""
+    cfg = rig_config(tmp_path)
+    agent = fixed_policy(ObservationBuilder(cfg, 1).obs_dim, N)
+    folder = tmp_path / "agent"
+    folder.mkdir()
+    Agent.save_policy(agent.policy, agent.obs_dim, N, [32], folder / POLICY_FILE)
+    (folder / CONFIG_FILE).write_text(to_toml(cfg))
+    return folder
+
+
+def test_cli_check_tare_and_dry_run_drive_against_the_twin(tmp_path, run_dir):
+    from cli.main import app
+
+    cfg = rig_config(tmp_path, **{"environment.episode_duration": 0.25, "rig.twin.tension_bias": 1.234})
+    with Twin(cfg) as twin:
+        config = tmp_path / "rig.toml"
+        config.write_text(to_toml(twin.client_config()))
+        runner = CliRunner()
+        checked = runner.invoke(app, ["rig", "check", "--config", str(config)])
+        assert checked.exit_code == 0, checked.output
+        assert checked.output.count("ok") >= 6  # 4 boards, the DAQ and the pose
+        tared = runner.invoke(app, ["rig", "tare", "--config", str(config)])
+        assert tared.exit_code == 0 and tared.output.count("1.234") == N, tared.output  # the bias, ropes slack
+        result = runner.invoke(app, ["rig", "drive", str(run_dir), "--config", str(config), "--policy", "last",
+                                     "--dry-run", "--out", str(tmp_path / "drive")])
+        assert result.exit_code == 0, result.output
+        assert "drive complete" in result.output and "dry run" in result.output
+        assert np.array_equal(twin.winches.rope_setpoints(), np.zeros(N))
+    _, [(meta, drives)] = load_trajectories(tmp_path / "drive" / TRAJECTORY)
+    assert meta["kind"] == "rig" and drives.valid.all()
+
+
+def test_cli_names_the_unset_port_fields(run_dir):
+    from cli.main import app
+
+    result = CliRunner().invoke(app, ["rig", "drive", str(run_dir)])
+    assert result.exit_code == 2
+    assert "rig.winches.boards[0].url" in result.output and "rig.daq.url" in result.output
+    assert "rig.pose_url" in result.output and "Traceback" not in result.output
+
+
+def test_cli_stop_and_reset(tmp_path):
+    from cli.main import app
+
+    stop_file = tmp_path / "rig.stop"
+    runner = CliRunner()
+    result = runner.invoke(app, ["rig", "stop", "--set", f"rig.safety.stop_file={stop_file}"])
+    assert result.exit_code == 0 and stop_file.exists()
+    result = runner.invoke(app, ["rig", "reset", "--set", f"rig.safety.stop_file={stop_file}",
+                                 "--set", f"rig.safety.latch_file={tmp_path / 'rig.fault'}"])
+    assert result.exit_code == 0 and not stop_file.exists()
+
+
+@pytest.mark.slow
+def test_rig_twin_command_serves_a_robot_in_its_own_process(tmp_path):
+    from cli.main import app
+    from rig.twin import spawn_twin, twin_anchors
+
+    settings = ["rig.twin.seed=5", "rig.twin.robots=3", "rig.twin.robot=2", "rig.daq.timeout=0.2"]
+    proc, config = spawn_twin(settings, tmp_path)
+    try:
+        checked = CliRunner().invoke(app, ["rig", "check", "--config", str(config)])
+        assert checked.exit_code == 0, checked.output
+        hidden = np.asarray(json.loads((tmp_path / "anchors.json").read_text())["anchors"])
+        from cdpr_ti.config import load_config
+
+        assert np.array_equal(hidden, twin_anchors(load_config(preset="paper", overrides=settings)))
+    finally:
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=60) == 0
