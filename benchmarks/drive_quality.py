@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cdpr_ti.agent import Agent
+from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
 from cdpr_ti.apps.train import evaluate_policy
 
 
@@ -26,7 +27,7 @@ def main() -> None:
     parser.add_argument("--which", choices=["best", "last"], default="best")
     args = parser.parse_args()
     table = Table(title=f"{args.robots} held-out robots (seed {args.seed}), {args.which} policy")
-    for col in ("run", "target", "valid points", "drives < 150", "directionality", "progress (m)", "eval s"):
+    for col in ("run", "target", "valid points", f"drives {SHORT_DRIVE_LABEL}", "directionality", "progress (m)", "eval s"):
         table.add_column(col, justify="right")
     for run in args.runs:
         agent = Agent.load(run, which=args.which)

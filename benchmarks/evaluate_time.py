@@ -29,7 +29,7 @@ from cdpr_ti.apps.evaluate import evaluate
 from cdpr_ti.apps.train import PAPER_TARGETS
 from cdpr_ti.config import load_config, make_config
 from cdpr_ti.envs.task import DriveTask
-from cdpr_ti.sim.batch import BatchSim
+from cdpr_ti.envs.robots import make_sim
 from cdpr_ti.sim.geometry import euler_to_matrix
 
 
@@ -90,7 +90,7 @@ def main() -> None:
         size = path.stat().st_size
         t_frames = per_frame_log(result, args.frame_robots, Path(tmp) / "frames.rrd")
     dcfg = drive_config(cfg)
-    sim = BatchSim(dcfg, args.robots, anchors=evaluation_anchors(dcfg, args.robots, cfg.evaluation.seed))
+    sim = make_sim(dcfg, args.robots, anchors=evaluation_anchors(dcfg, args.robots, cfg.evaluation.seed))
     zero = np.zeros((args.robots, cfg.mechanism.num_cables))
     start = time.perf_counter()
     for _ in range(len(agents) * dcfg.environment.max_steps):

@@ -16,7 +16,8 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
-from cdpr_ti import BatchSim, load_config
+from cdpr_ti import load_config
+from cdpr_ti.envs.robots import make_sim
 from cdpr_ti.sim import reference
 
 
@@ -51,7 +52,7 @@ def main() -> None:
     n = cfg.mechanism.num_cables
     rng = np.random.default_rng(0)
     for size in [int(s) for s in args.sizes.split(",")]:
-        sim = BatchSim(cfg, size)
+        sim = make_sim(cfg, size)
         delta = torch.as_tensor(rng.uniform(-1e-4, 1e-4, (size, n)), dtype=sim.dtype)
         sim.reset()
         t_kernel = time_calls(lambda: sim.step(delta), args.seconds)

@@ -22,7 +22,7 @@ from cdpr_ti.agent import Agent
 from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
 from cdpr_ti.config import make_config
 from cdpr_ti.envs.task import DriveTask
-from cdpr_ti.sim.batch import BatchSim
+from cdpr_ti.envs.robots import make_sim
 
 
 def main() -> None:
@@ -39,7 +39,7 @@ def main() -> None:
     reference = DriveTask(make_config(cfg, overrides={"simulation.substeps": args.reference}), args.robots, anchors=anchors)
     reference.reset()
     counts = [int(k) for k in args.substeps.split(",")]
-    sims = {k: BatchSim(make_config(cfg, overrides={"simulation.substeps": k}), args.robots, anchors=anchors) for k in counts}
+    sims = {k: make_sim(make_config(cfg, overrides={"simulation.substeps": k}), args.robots, anchors=anchors) for k in counts}
     errors: dict[int, list[np.ndarray]] = {k: [] for k in counts}
     alive = np.ones(args.robots, dtype=bool)
     for _ in range(cfg.environment.max_steps):

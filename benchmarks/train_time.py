@@ -1,15 +1,18 @@
-"""Wall time and environment steps for one agent to reach the drive-quality goal, beside the paper's training time.
+"""Wall time and environment steps for agents to reach the drive-quality goal, per target and seed, beside the paper's.
 
-    python benchmarks/train_time.py [--target 0.8,0,0.75] [--total-steps N] [--no-anchor-comparison] [--set KEY=VALUE ...]
+    python benchmarks/train_time.py [--targets paper | x,y,z;x,y,z] [--seeds 0,1,2] [--total-steps N]
+                                    [--grid] [--no-anchor-comparison] [--set KEY=VALUE ...]
 
-Trains one agent with the default configuration (plus any --set) and reads its evaluation rows
-(``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator):
-the first row whose latest, averaged or slow-averaged actor meets the goal (valid points >= 98%, directionality
->= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best policy is
-then checked on 100 held-out robots (seed 999). Then, unless --no-anchor-comparison, the same
-budget (steps) is trained with the other ``training.anchors`` setting (fixed nominal anchors, the
-paper's method, vs anchors redrawn per episode) and both are reported side by side, with the ratio
-of their wall times measured in this process.
+Trains one agent per target and seed with the default configuration (plus any --set) and reads its evaluation
+rows (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator): the
+first row whose latest, averaged or slow-averaged actor meets the goal (valid points >= 98%, directionality
+>= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best
+policy is then checked on 100 held-out robots (seed 999) at the nominal physics, with the issue's full nominal
+bar (also <= 2 drives under 150 points and |alpha|, |beta| <= 0.3 rad over valid points); with --grid also on the
+default robustness grid (worst cell, cells with >= 95% valid and >= 0.4 m). Per target: every seed, the mean and
+the worst over seeds. With one target and one seed and unless --no-anchor-comparison, the same budget (steps) is
+trained with the other ``training.anchors`` setting and both are reported side by side, with the ratio of their
+wall times measured in this process.
 
 The paper's reference (Zhang & Guo 2024): 800 episodes in about 30 minutes on a 6-thread
 i7-8700K (TF-Agents, one robot). That is another machine, so the ratio printed against it is only
@@ -29,11 +32,16 @@ from rich.console import Console
 from rich.table import Table
 
 from cdpr_ti.agent import Agent
-from cdpr_ti.apps.train import evaluate_policy, row_qualities, train
+from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
+from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors, policy_controller
+from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_grid
+from cdpr_ti.apps.train import PAPER_TARGETS, row_qualities, train
 from cdpr_ti.config import load_config
 
 GOAL = {"valid_fraction": 0.98, "directionality": 0.9, "progress": 0.5}
+NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most, beside GOAL's at-least figures
 PAPER_EPISODES, PAPER_WALL_S = 800, 30 * 60
+NOMINAL_CELL = {"sensors": "none", "delay": 0}  # with the configuration's own k, c and rope-law reading
 
 
 def meets_goal(quality: dict) -> bool:
@@ -52,31 +60,105 @@ def run_one(overrides: list[str], run_dir: Path) -> dict:
     wall = time.perf_counter() - start
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
     first = next(({**r, **goal_quality(r)} for r in rows if goal_quality(r)), None)
-    held_out = evaluate_policy(cfg, Agent.load(run_dir, which="best").act, 100, 999)
+    agent = Agent.load(run_dir, which="best")
+    held_out = held_out_nominal(cfg, agent)
     return {"cfg": cfg, "wall_s": wall, "summary": summary, "first_goal": first, "best": summary["best"],
-            "held_out": held_out, "episodes": summary["episodes"]}
+            "held_out": held_out, "episodes": summary["episodes"], "agent": agent}
+
+
+def held_out_nominal(cfg, agent) -> dict:
+    """The agent on 100 held-out robots (seed 999) at the nominal physics: quality plus max |alpha|, |beta| (rad)."""
+    dcfg = drive_config(cfg)
+    cell = {"reading": cfg.simulation.damping_rate, "damping": cfg.mechanism.rope_damping,
+            "stiffness": cfg.mechanism.rope_stiffness, **NOMINAL_CELL}
+    row = drive_cells(dcfg, policy_controller(agent.act), evaluation_anchors(dcfg, 100, 999), [cell])[0]
+    row["nominal_goal"] = meets_goal(row) and all(row[k] <= v for k, v in NOMINAL_BAR.items())
+    return row
 
 
 def fmt_quality(q: dict) -> str:
-    return f"{q['valid_fraction']:.1%} valid, {q['short_drives']} < 150, dir {q['directionality']:.2f}, {q['progress']:.3f} m"
+    tilt = f", tilt {q['max_tilt']:.2f} rad" if "max_tilt" in q else ""
+    return (f"{q['valid_fraction']:.1%} valid, {q['short_drives']} {SHORT_DRIVE_LABEL}, dir {q['directionality']:.2f}, "
+            f"{q['progress']:.3f} m{tilt}")
+
+
+def parse_targets(text: str) -> list[tuple[float, ...]]:
+    if text == "paper":
+        return [tuple(t) for t in PAPER_TARGETS]
+    return [tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip()]
+
+
+def grid_figures(cfg, agent) -> dict:
+    """The default robustness grid on 100 held-out robots (seed 999): worst cell and cells meeting the bar."""
+    from cdpr_ti.config import make_config
+
+    ecfg = make_config(cfg, overrides={"evaluation.robots": 100, "evaluation.seed": 999})
+    rows = robustness_grid(ecfg, [("agent", agent)], GridAxes(), baselines=False).rows
+    worst = min(rows, key=lambda r: (r["valid_fraction"], r["progress"]))
+    return {"cells": len(rows), "meeting": sum(meets(r) for r in rows), "worst_valid": worst["valid_fraction"],
+            "min_progress": min(r["progress"] for r in rows)}
+
+
+def per_target_table(console, results: dict, with_grid: bool) -> None:
+    """One row per target and seed, then the mean and the worst over seeds."""
+    table = Table(title="Time to the goal and the chosen policy on 100 held-out robots (seed 999), nominal physics")
+    cols = ["target", "seed", "goal first met", "wall s", "held-out", "nominal bar"] + (["grid cells ok", "grid worst"] if with_grid else [])
+    for col in cols:
+        table.add_column(col)
+    for target, runs in results.items():
+        for seed, res in runs.items():
+            first, h = res["first_goal"], res["held_out"]
+            reached = f"{first['wall_s']:.0f} s, {first['steps']:,} steps" if first else "never"
+            extra = [f"{res['grid']['meeting']}/{res['grid']['cells']}", f"{res['grid']['worst_valid']:.1%}, "
+                     f"{res['grid']['min_progress']:.2f} m"] if with_grid else []
+            table.add_row(str(target), str(seed), reached, f"{res['wall_s']:.0f}", fmt_quality(h),
+                          "yes" if h["nominal_goal"] else "no", *extra)
+        held = [r["held_out"] for r in runs.values()]
+        times = [r["first_goal"]["wall_s"] if r["first_goal"] else float("inf") for r in runs.values()]
+        mean = {k: sum(h[k] for h in held) / len(held) for k in ("valid_fraction", "directionality", "progress", "max_tilt")}
+        worst = {"valid_fraction": min(h["valid_fraction"] for h in held), "directionality": min(h["directionality"] for h in held),
+                 "progress": min(h["progress"] for h in held), "max_tilt": max(h["max_tilt"] for h in held)}
+        for name, q, t in (("mean", mean, sum(times) / len(times)), ("worst", worst, max(times))):
+            table.add_row(str(target), name, f"{t:.0f} s" if t != float("inf") else "never", "",
+                          f"{q['valid_fraction']:.1%} valid, dir {q['directionality']:.2f}, {q['progress']:.3f} m, "
+                          f"tilt {q['max_tilt']:.2f} rad", f"{sum(h['nominal_goal'] for h in held)}/{len(held)}",
+                          *([""] * (2 if with_grid else 0)), style="bold")
+    console.print(table)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--target", default="0.8,0,0.75", help="x,y,z in m")
+    parser.add_argument("--targets", "--target", dest="targets", default="0.8,0,0.75", help="'paper' (the four targets) or x,y,z;x,y,z in m")
+    parser.add_argument("--seeds", default="0", help="training seeds, comma-separated")
+    parser.add_argument("--grid", action="store_true", help="also drive each chosen policy on the robustness grid")
     parser.add_argument("--total-steps", type=int, default=None, help="transitions (default: training.total_steps)")
     parser.add_argument("--no-anchor-comparison", action="store_true")
     parser.add_argument("--set", dest="sets", action="append", default=[], help="config override KEY=VALUE")
     parser.add_argument("--out", type=Path, default=None, help="keep the run directories here (default: a temp dir)")
     args = parser.parse_args()
-    target = [float(v) for v in args.target.split(",")]
-    overrides = [*args.sets, f"environment.target={target}"]
-    if args.total_steps:
-        overrides.append(f"training.total_steps={args.total_steps}")
+    targets = parse_targets(args.targets)
+    seeds = [int(v) for v in args.seeds.split(",")]
     console = Console(width=160)
     base = args.out or Path(tempfile.mkdtemp(prefix="cdpr_train_time_"))
     console.print(f"torch threads: {torch.get_num_threads()}; run directories under {base}")
-
+    if len(targets) > 1 or len(seeds) > 1:
+        results: dict = {}
+        for target in targets:
+            for seed in seeds:
+                sets = [*args.sets, f"environment.target={list(target)}", f"training.seed={seed}"]
+                if args.total_steps:
+                    sets.append(f"training.total_steps={args.total_steps}")
+                res = run_one(sets, base / f"target_{'_'.join(f'{v:g}' for v in target)}_seed{seed}")
+                if args.grid:
+                    res["grid"] = grid_figures(res["cfg"], res["agent"])
+                results.setdefault(target, {})[seed] = res
+                console.print(f"target {target} seed {seed}: {res['wall_s']:.0f} s, held-out {fmt_quality(res['held_out'])}")
+        per_target_table(console, results, args.grid)
+        return
+    target = list(targets[0])
+    overrides = [*args.sets, f"environment.target={target}", f"training.seed={seeds[0]}"]
+    if args.total_steps:
+        overrides.append(f"training.total_steps={args.total_steps}")
     default = run_one(overrides, base / "default")
     cfg = default["cfg"]
     tr = cfg.training

@@ -86,3 +86,26 @@ def simulate(batch: ReferenceBatch, com0, R0, actions, Ts, rtol=1e-9, atol=1e-12
         rots.append(R.copy())
         tens.append(batch.tensions(y, d, rate)[0])
     return np.array(pos), np.array(rots), np.array(tens)
+
+
+def straight_line_commands(mech, anchors, steps: int, peak: float) -> np.ndarray:
+    """(steps, R, n) rope reeled in per step (m) that moves each robot's platform along +x with its orientation
+    held, speeding up over 8 steps, scaled so that its largest rope change per step is ``peak`` m. Inverse
+    kinematics of straight ropes from anchors (R, n, 3) to the attachments of ``mech`` only."""
+    speed = np.minimum(np.arange(1, steps + 1) / 8, 1.0)
+    pose0 = np.asarray(mech.initial_pose, dtype=float)
+    offsets = 1e-3 * np.concatenate([[0.0], np.cumsum(speed)])
+    rot0 = _euler_zyx(pose0[3:])
+    points = pose0[:3] + np.asarray(mech.attachments, float) @ rot0.T  # (n, 3) at Pos0
+    lengths = np.stack([np.linalg.norm(np.asarray(anchors, float) - (points + [dx, 0.0, 0.0]), axis=-1) for dx in offsets])
+    delta = -np.diff(lengths, axis=0)  # reeled in = shortening
+    return delta * (peak / np.abs(delta).max(axis=(0, 2)))[None, :, None]
+
+
+def _euler_zyx(angles) -> np.ndarray:
+    """R = Rz(gamma) Ry(beta) Rx(alpha) for angles (alpha, beta, gamma) rad."""
+    a, b, g = angles
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    rz = np.array([[np.cos(g), -np.sin(g), 0], [np.sin(g), np.cos(g), 0], [0, 0, 1]])
+    return rz @ ry @ rx

@@ -353,7 +353,7 @@ def test_drive_mode_terminates_on_slack_and_pose_bounds(drive):
 def test_history_with_actions(history):
     task = history.unwrapped.task
     frame_dim = 6 + 8 + 8  # pose, tensions, previous action
-    assert task.frame_dim == frame_dim
+    assert task.observations.frame_dim == frame_dim
     assert history.single_observation_space.shape == (3 * frame_dim,)
     obs0, _ = history.reset(seed=0)
     assert obs0.shape == (N, 3 * frame_dim)
@@ -380,6 +380,23 @@ def test_history_with_actions(history):
     np.testing.assert_allclose(obs2[:, frame_dim + 14 : 2 * frame_dim], a1, atol=1e-7)
     np.testing.assert_array_equal(obs2[:, 2 * frame_dim :], obs0[:, :frame_dim])
 
+
+
+def test_resetting_some_robots_leaves_the_history_of_the_others(history):
+    """An autoreset of robot 0 must not push a duplicate frame into the history of robots still mid-episode."""
+    history.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(2):
+        history.step(rng.uniform(-0.2, 0.2, (N, 8)).astype(np.float32))
+    task = history.unwrapped.task
+    before = task.observation()
+    mask = np.zeros(N, dtype=bool)
+    mask[0] = True
+    task.reset(mask)
+    after = task.observation()
+    np.testing.assert_array_equal(after[1:], before[1:])
+    frame_dim = task.observations.frame_dim
+    np.testing.assert_array_equal(after[0, frame_dim:2 * frame_dim], after[0, :frame_dim])
 
 # -- compensator -----------------------------------------------------------------------------------
 

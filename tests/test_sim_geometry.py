@@ -5,7 +5,7 @@ import pytest
 from scipy.optimize import linprog, minimize
 
 from cdpr_ti import load_config
-from cdpr_ti.sim.batch import draw_anchors
+from cdpr_ti.envs.robots import draw_anchors
 from cdpr_ti.sim.geometry import (
     euler_to_matrix,
     gravity_wrench,

@@ -9,8 +9,12 @@ import numpy as np
 
 from cdpr_ti.config import Config, make_config
 from cdpr_ti.envs.task import DriveTask
-from cdpr_ti.sim.batch import draw_anchors
+from cdpr_ti.envs.robots import draw_anchors
 from cdpr_ti.sim.geometry import pretension_for
+
+# Figure 7's short drive: fewer than 150 valid points of a 200-point drive (scaled to other drive lengths).
+SHORT_DRIVE_SHARE = 150 / 200
+SHORT_DRIVE_LABEL = "< 150"
 
 # A controller gets the task and the step index and returns normalized actions (N, n) in [-1, 1].
 Controller = Callable[[DriveTask, int], np.ndarray]
@@ -87,7 +91,7 @@ def drive(cfg: Config, controller: Controller, anchors: np.ndarray, frame_yaw: f
 
 
 def quality(drives: Drives, target) -> dict[str, float]:
-    """valid_fraction (of planned points), short_drives (< 150 valid points of 200), directionality (mean cosine
+    """valid_fraction (of planned points), short_drives (fewer than SHORT_DRIVE_SHARE of the planned points valid: < 150 of 200), directionality (mean cosine
     between each drive's displacement and the direction to the target), progress (mean displacement along it, m).
     Displacements are taken at each drive's last valid point."""
     valid_steps = drives.valid_steps
@@ -100,7 +104,7 @@ def quality(drives: Drives, target) -> dict[str, float]:
     cos = np.where(length > 1e-9, (disp * direction).sum(1) / np.maximum(length, 1e-12), 0.0)
     return {
         "valid_fraction": float(valid_steps.sum() / (len(start) * drives.max_steps)),
-        "short_drives": int((valid_steps < 150 * drives.max_steps / 200).sum()),
+        "short_drives": int((valid_steps < SHORT_DRIVE_SHARE * drives.max_steps).sum()),
         "directionality": float(cos.mean()),
         "progress": float((disp * direction).sum(1).mean()),
     }

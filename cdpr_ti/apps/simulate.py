@@ -10,7 +10,7 @@ import numpy as np
 
 from cdpr_ti.config import Config
 from cdpr_ti.envs.task import compensator_active, compensator_command
-from cdpr_ti.sim.batch import BatchSim
+from cdpr_ti.envs.robots import RobotSampler, make_sim
 from cdpr_ti.sim.model import RUNNING
 
 
@@ -51,7 +51,8 @@ def rollout(
     ``random`` commands are uniform in +-amplitude * action_bound per rope and step; the tension
     compensator is applied as configured (mode 'always', or 'drive' with drive termination).
     """
-    sim = BatchSim(cfg, num_envs)
+    sampler = RobotSampler(cfg)
+    sim = make_sim(cfg, num_envs, sampler=sampler)
     n = cfg.mechanism.num_cables
     rng = np.random.default_rng(seed)
     mech = cfg.mechanism
@@ -88,7 +89,7 @@ def rollout(
         num_envs=num_envs,
         steps=steps,
         feasible=int(sim.feasible.sum()),
-        redraws=sim.redraws,
+        redraws=sampler.redraws,
         tension_min=t_min,
         tension_mean=t_sum / (count * steps),
         tension_max=t_max,

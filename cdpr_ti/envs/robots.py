@@ -1,13 +1,177 @@
-"""Simulated robots from a configuration: the one place that turns a :class:`Config` into a :class:`BatchSim`."""
+"""Simulated robots from a configuration: the one place that turns a :class:`Config` into a :class:`BatchSim`.
+
+The simulator core (:mod:`cdpr_ti.sim`) knows a :class:`RobotModel` and per-robot arrays only; drawing the
+unknown anchors (``randomization``), their pretension and the numerics settings come from here.
+"""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 from cdpr_ti.config import Config
 from cdpr_ti.sim.batch import BatchSim
+from cdpr_ti.sim.geometry import Pretension, active_axes, euler_to_matrix, matrix_to_quat, pretension_for
+from cdpr_ti.sim.model import RobotModel, RobotPhysics
 
 
-def make_sim(cfg: Config, num_envs: int, anchors: np.ndarray | None = None) -> BatchSim:
-    """``num_envs`` robots of ``cfg``: given anchors (num_envs, n, 3) m, or drawn per ``cfg.randomization``."""
-    return BatchSim(cfg, num_envs, anchors=anchors)
+class Robots(NamedTuple):
+    """Robots to install in a :class:`BatchSim`: anchors (M, n, 3) m, pretension (M, n) N, feasible (M,) and
+    physics (M robots)."""
+
+    anchors: np.ndarray
+    pretension: np.ndarray
+    feasible: np.ndarray
+    physics: RobotPhysics
+
+
+def robot_model(cfg: Config) -> RobotModel:
+    """What every robot of ``cfg`` shares: platform, ropes, numerics."""
+    mech, sim = cfg.mechanism, cfg.simulation
+    pose0 = np.asarray(mech.initial_pose, dtype=float)
+    rot0 = euler_to_matrix(pose0[3:])
+    com = np.asarray(mech.center_of_mass, dtype=float)
+    return RobotModel(
+        num_cables=mech.num_cables,
+        axes=active_axes(mech.dof),
+        mass=mech.mass,
+        inertia=np.asarray(mech.inertia, dtype=float),
+        attachments_com=np.asarray(mech.attachments, dtype=float) - com,
+        center_of_mass=com,
+        gravity=np.asarray(mech.gravity, dtype=float),
+        stiffness=mech.rope_stiffness,
+        damping=mech.rope_damping,
+        linear_damping=mech.platform_linear_damping,
+        angular_damping=mech.platform_angular_damping,
+        control_period=cfg.environment.control_period,
+        substeps=sim.substeps,
+        integrator=sim.integrator,
+        length_profile=sim.length_profile,
+        damping_rate=sim.damping_rate,
+        rope_law=sim.rope_law,
+        smooth_elongation=sim.smooth_elongation,
+        max_speed=sim.max_speed,
+        com0=pose0[:3] + rot0 @ com,
+        quat0=matrix_to_quat(rot0),
+    )
+
+
+def draw_anchors(cfg: Config, rng: np.random.Generator, count: int) -> np.ndarray:
+    """(count, n, 3) anchors drawn uniformly in a cube of edge ``randomization.cube_edge`` around nominal, m.
+
+    Planar robots are perturbed in x and z only.
+    """
+    nominal = np.asarray(cfg.mechanism.anchors, dtype=float)
+    half = 0.5 * cfg.randomization.cube_edge
+    offset = rng.uniform(-half, half, size=(count,) + nominal.shape)
+    if cfg.mechanism.dof == "planar":
+        offset[..., 1] = 0.0
+    return nominal + offset
+
+
+def draw_physics(cfg: Config, rng: np.random.Generator, count: int) -> tuple[RobotPhysics, np.ndarray]:
+    """``count`` robots' physics per ``randomization.physics`` (nominal where a range is None) and their target
+    pretension (count,) N. Stiffness and damping log-uniform, mass and target pretension uniform."""
+    mech, ranges = cfg.mechanism, cfg.randomization.physics
+
+    def draw(interval, nominal: float, log: bool = False) -> np.ndarray:
+        if interval is None:
+            return np.full(count, float(nominal))
+        if log:
+            return np.exp(rng.uniform(np.log(interval[0]), np.log(interval[1]), count))
+        return rng.uniform(interval[0], interval[1], count)
+
+    stiffness = draw(ranges.stiffness, mech.rope_stiffness, log=True)
+    damping = draw(ranges.damping, mech.rope_damping, log=True)
+    mass_scale = draw(ranges.mass, mech.mass) / mech.mass
+    target = draw(ranges.target_pretension, mech.target_pretension)
+    if ranges.total_rate_share is None:
+        total_rate = np.full(count, cfg.simulation.damping_rate == "elongation")
+    else:
+        total_rate = rng.random(count) < ranges.total_rate_share
+    return RobotPhysics(stiffness, damping, mass_scale, total_rate), target
+
+
+def robot_pretension(cfg: Config, anchors: np.ndarray, mass_scale: np.ndarray | None = None,
+                     target: np.ndarray | None = None) -> Pretension:
+    """Pretension at Pos0 of robots with anchors (M, n, 3) m, each for its own platform mass (mass_scale (M,) times
+    mechanism.mass) and target pretension (M,) N (None: the mechanism's). Robots sharing both are solved together."""
+    mech = cfg.mechanism
+    count = len(anchors)
+    mass_scale = np.ones(count) if mass_scale is None else np.asarray(mass_scale, dtype=float)
+    target = np.full(count, mech.target_pretension) if target is None else np.asarray(target, dtype=float)
+    keys, group = np.unique(np.stack([mass_scale, target], axis=1), axis=0, return_inverse=True)
+    group = group.ravel()
+    out = Pretension(np.zeros((count, mech.num_cables)), np.zeros(count, dtype=bool), np.zeros(count, dtype=bool))
+    for j, (scale, aim) in enumerate(keys):
+        sel = group == j
+        nominal = scale == 1.0 and aim == mech.target_pretension
+        sub = pretension_for(mech if nominal else mech.model_copy(update={"mass": mech.mass * scale,
+                                                                          "target_pretension": aim}), anchors[sel])
+        out.tension[sel], out.feasible[sel], out.rank_ok[sel] = sub.tension, sub.feasible, sub.rank_ok
+    return out
+
+
+class RobotSampler:
+    """Unknown robots drawn with a seeded generator (anchors, and physics per ``randomization.physics``);
+    infeasible draws redrawn or kept per ``randomization``."""
+
+    def __init__(self, cfg: Config, seed: int | None = None):
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.randomization.seed if seed is None else seed)
+        self.redraws = 0  # infeasible draws replaced so far
+
+    def reseed(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def draw(self, count: int, anchors: np.ndarray | None = None) -> Robots:
+        """``count`` robots: anchors drawn (or the given anchors (count, n, 3) m, then only the physics is drawn),
+        physics per ``randomization.physics``, their pretension and feasibility."""
+        given = anchors is not None
+        anchors = np.array(anchors, dtype=float) if given else draw_anchors(self.cfg, self.rng, count)
+        physics, target = draw_physics(self.cfg, self.rng, count)
+        pre = robot_pretension(self.cfg, anchors, physics.mass_scale, target)
+        if self.cfg.randomization.on_infeasible == "redraw":
+            for _ in range(self.cfg.randomization.max_redraws):
+                bad = np.flatnonzero(~pre.feasible)
+                if len(bad) == 0 or (given and not self.cfg.randomization.physics.active):
+                    break
+                self.redraws += len(bad)
+                if not given:
+                    anchors[bad] = draw_anchors(self.cfg, self.rng, len(bad))
+                sub_physics, sub_target = draw_physics(self.cfg, self.rng, len(bad))
+                for name in ("stiffness", "damping", "mass_scale", "total_rate"):
+                    getattr(physics, name)[bad] = getattr(sub_physics, name)
+                target[bad] = sub_target
+                sub = robot_pretension(self.cfg, anchors[bad], sub_physics.mass_scale, sub_target)
+                pre.tension[bad], pre.feasible[bad] = sub.tension, sub.feasible
+        return Robots(anchors, pre.tension, pre.feasible, physics)
+
+
+def given_robots(cfg: Config, anchors: np.ndarray, physics: RobotPhysics | None = None) -> Robots:
+    """Given anchors (M, n, 3) m and physics (None: nominal) with their pretension (M, n) N and feasibility (M,)
+    (infeasible ones are flagged)."""
+    anchors = np.asarray(anchors, dtype=float)
+    physics = RobotPhysics.nominal(robot_model(cfg), len(anchors)) if physics is None else physics
+    pre = robot_pretension(cfg, anchors, physics.mass_scale)
+    return Robots(anchors, pre.tension, pre.feasible, physics)
+
+
+def make_sim(cfg: Config, num_envs: int, anchors: np.ndarray | None = None,
+             sampler: RobotSampler | None = None, physics: RobotPhysics | None = None) -> BatchSim:
+    """``num_envs`` robots of ``cfg``: given anchors (num_envs, n, 3) m with given physics (None: nominal), or drawn
+    by ``sampler`` (default: one seeded with ``randomization.seed``)."""
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if anchors is not None:
+        anchors = np.asarray(anchors, dtype=float)
+        expected = (num_envs, cfg.mechanism.num_cables, 3)
+        if anchors.shape != expected:
+            raise ValueError(f"anchors must have shape {expected} (robots, ropes, xyz), got {anchors.shape}")
+        robots = given_robots(cfg, anchors, physics)
+    else:
+        robots = (sampler or RobotSampler(cfg)).draw(num_envs)
+    sim = cfg.simulation
+    return BatchSim(robot_model(cfg), *robots[:3], arch=sim.arch, precision=sim.precision, fast_math=sim.fast_math,
+                    physics=robots.physics)

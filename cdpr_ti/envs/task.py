@@ -1,4 +1,4 @@
-"""The driving task over a :class:`BatchSim`: observations, compensator, reward and termination, batched.
+"""The driving task over a batch of simulated robots: observations, compensator, reward and termination, batched.
 
 No autoreset here: :class:`cdpr_ti.envs.vector.CDPRVectorEnv` and :class:`cdpr_ti.envs.single.CDPREnv`
 put the gymnasium conventions on top. Arrays are numpy, first axis = robot.
@@ -9,9 +9,11 @@ from __future__ import annotations
 import numpy as np
 
 from cdpr_ti.config import Config, make_config
-from cdpr_ti.sim.batch import BatchSim
+from cdpr_ti.envs.observation import ObservationBuilder
+from cdpr_ti.envs.robots import RobotSampler, given_robots, make_sim
+from cdpr_ti.envs.sensors import SensorSettings, Sensors, draw_sensor_settings
 from cdpr_ti.sim.geometry import active_axes, rotate_pose_z, rotation_z
-from cdpr_ti.sim.model import RUNNING
+from cdpr_ti.sim.model import RUNNING, RobotPhysics
 
 
 def compensator_command(cfg: Config, tension: np.ndarray) -> np.ndarray:
@@ -70,19 +72,33 @@ def rotated_robot_config(cfg: Config, angle: float) -> Config:
 
 
 class DriveTask:
-    """N robots driven toward ``environment.target``; see the README for the observation layout.
+    """N robots driven toward ``environment.target``; observations as :mod:`cdpr_ti.envs.observation` defines them.
 
     ``frame_yaw`` (rad, Section 5): the robots are the configured ones turned by this angle about the world z
     axis (given ``anchors`` are world anchors of such robots). Observations, constraints and reward see poses
     in the robot's own (unturned) frame, so an agent trained on the configured robot drives the turned one.
+
+    Per-robot ``physics`` (with given anchors; None: nominal) and ``sensors`` (None: ``environment.sensors``, or
+    drawn per ``randomization.sensors`` where the robots are drawn). Drawn robots get new physics and sensor
+    settings whenever their anchors are redrawn. The observation and the compensator see the sensors' delayed,
+    noisy measurements (:mod:`cdpr_ti.envs.sensors`); constraints and reward use the true state.
     """
 
-    def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None, frame_yaw: float = 0.0):
+    def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None, frame_yaw: float = 0.0,
+                 physics: RobotPhysics | None = None, sensors: SensorSettings | None = None):
         self.cfg = cfg
         self.num_envs = num_envs
         self.frame_yaw = float(frame_yaw)
-        self.sim = BatchSim(rotated_robot_config(cfg, frame_yaw) if frame_yaw else cfg, num_envs, anchors=anchors)
+        self.robot_cfg = rotated_robot_config(cfg, frame_yaw) if frame_yaw else cfg
+        self.sampler = RobotSampler(self.robot_cfg)
+        self.sim = make_sim(self.robot_cfg, num_envs, anchors=anchors, sampler=self.sampler, physics=physics)
         self.given_anchors = anchors is not None
+        self.randomize_sensors = not self.given_anchors and cfg.randomization.sensors.active
+        if sensors is None:
+            sensors = (draw_sensor_settings(cfg, self.sampler.rng, num_envs) if self.randomize_sensors
+                       else SensorSettings.configured(cfg, num_envs))
+        self.sensors = Sensors(num_envs, cfg.mechanism.num_cables, sensors,
+                               np.random.default_rng([cfg.randomization.seed, 1]))
         mech, env = cfg.mechanism, cfg.environment
         self.n = mech.num_cables
         self.axes = list(active_axes(mech.dof))
@@ -90,15 +106,15 @@ class DriveTask:
         self.pose_bounds = np.asarray(mech.pose_bounds, dtype=float)
         self.target = np.asarray(env.target, dtype=float)
         self.max_steps = env.max_steps
-        obs = env.observation
-        self.frame_dim = len(self.axes) + self.n * (1 + obs.include_rope_commands + obs.include_actions)
-        self.obs_dim = self.frame_dim * (1 + obs.history)
-        self.frames = np.zeros((num_envs, 1 + obs.history, self.frame_dim), dtype=np.float32)
+        self.observations = ObservationBuilder(cfg, num_envs)
+        self.obs_dim = self.observations.obs_dim
         self.last_action = np.zeros((num_envs, self.n))
         self.steps = np.zeros(num_envs, dtype=np.int64)
         self.dist = np.zeros(num_envs)
         self.dist_initial = np.linalg.norm(self.pose0[:3] - self.target)
         self.compensate = compensator_active(cfg)
+        self.measured_pose = np.zeros((num_envs, 6))  # what the controller saw last: robot frame, m and rad
+        self.measured_tension = np.zeros((num_envs, self.n))  # N
 
     # -- observation ------------------------------------------------------------------------------
     def pose(self) -> np.ndarray:
@@ -106,42 +122,45 @@ class DriveTask:
         pose = self.sim.pose
         return rotate_pose_z(pose, -self.frame_yaw) if self.frame_yaw else pose
 
-    def frame(self, pose: np.ndarray, tension: np.ndarray) -> np.ndarray:
-        """(N, frame_dim): pose offset / Pos_b on the active axes, tensions mapped [F_min, F_max] -> [-1, 1], extras."""
-        mech, obs = self.cfg.mechanism, self.cfg.environment.observation
-        rel = ((pose - self.pose0) / self.pose_bounds)[:, self.axes]
-        mid, half = 0.5 * (mech.tension_max + mech.tension_min), 0.5 * (mech.tension_max - mech.tension_min)
-        parts = [rel, (tension - mid) / half]
-        if obs.include_rope_commands:
-            parts.append(self.sim.rope_command / self.pose_bounds[0])
-        if obs.include_actions:
-            parts.append(self.last_action)
-        return np.concatenate(parts, axis=1).astype(np.float32)
+    def frame(self, pose: np.ndarray, tension: np.ndarray | None = None) -> np.ndarray:
+        """(N, frame_dim) observation frame of measured pose (N, 6) and tensions (N, n) (None: the true ones), see
+        :mod:`cdpr_ti.envs.observation`."""
+        tension = self.sim.tension if tension is None else tension
+        return self.observations.frame(pose, tension, self.sim.rope_command, self.last_action)
+
+    def _measure(self, mask: np.ndarray | None = None) -> np.ndarray:
+        """Take the sensors' measurements for the robots in ``mask`` (all if None); returns the (N, frame_dim) frame."""
+        pose, tension = self.sensors.pose(), self.sensors.tension()
+        rows = slice(None) if mask is None else mask
+        self.measured_pose[rows], self.measured_tension[rows] = pose[rows], tension[rows]
+        return self.frame(self.measured_pose, self.measured_tension)
 
     def observation(self) -> np.ndarray:
-        return self.frames.reshape(self.num_envs, -1).copy()
-
-    def _push(self, frame: np.ndarray, reset_mask: np.ndarray) -> None:
-        self.frames[:, 1:] = self.frames[:, :-1].copy()
-        self.frames[:, 0] = frame
-        self.frames[reset_mask] = frame[reset_mask][:, None, :]
+        return self.observations.observation()
 
     # -- episode ----------------------------------------------------------------------------------
     def reset(self, mask: np.ndarray | None = None, seed: int | None = None, anchors: np.ndarray | None = None) -> None:
         """Reset robots in ``mask`` (all if None): new anchors if given or configured, then Pos0 at rest."""
         mask = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
         if seed is not None:
-            self.sim.rng = np.random.default_rng(seed)
+            self.sampler.reseed(seed)
+            self.sensors.rng = np.random.default_rng([seed, 1])
         if anchors is not None:
-            self.sim.set_anchors(anchors, mask)
+            robots = given_robots(self.robot_cfg, anchors, self.sim.physics.select(mask))
+            self.sim.set_robots(*robots[:3], mask, physics=robots.physics)
         elif not self.given_anchors and (self.cfg.randomization.redraw == "reset" or seed is not None):
-            self.sim.redraw_anchors(mask)
+            count = int(np.count_nonzero(mask))
+            robots = self.sampler.draw(count)
+            self.sim.set_robots(*robots[:3], mask, physics=robots.physics)
+            if self.randomize_sensors:
+                self.sensors.configure(draw_sensor_settings(self.cfg, self.sampler.rng, count), mask)
         self.sim.reset(mask)
         self.steps[mask] = 0
         self.last_action[mask] = 0.0
         pose = self.pose()
         self.dist[mask] = np.linalg.norm(pose[mask, :3] - self.target, axis=1)
-        self._push(self.frame(pose, self.sim.tension), mask)
+        self.sensors.reset(pose, self.sim.tension, mask)
+        self.observations.reset(self._measure(mask), mask)
 
     def step(self, action: np.ndarray, frozen: np.ndarray | None = None):
         """One control step. action (N, n) in [-1, 1]; robots in ``frozen`` get no command.
@@ -151,7 +170,7 @@ class DriveTask:
         action = np.clip(np.asarray(action, dtype=float).reshape(self.num_envs, self.n), -1.0, 1.0)
         delta = action * self.cfg.environment.action_bound
         if self.compensate:
-            delta = delta + compensator_command(self.cfg, self.sim.tension)
+            delta = delta + compensator_command(self.cfg, self.measured_tension)
         if frozen is not None:
             delta[frozen] = 0.0
         self.sim.step(delta)
@@ -175,7 +194,8 @@ class DriveTask:
             reward = shaped_reward(self.cfg, self.dist, dist, self.dist_initial, pose[:, 3:], tension, terminated,
                                    action, previous_action)
         self.dist = dist
-        self._push(self.frame(pose, tension), np.zeros(self.num_envs, dtype=bool))
+        self.sensors.record(pose, tension)
+        self.observations.push(self._measure())
         info = {
             "pose": pose,
             "tension": tension,

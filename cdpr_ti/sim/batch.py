@@ -11,96 +11,76 @@ import numpy as np
 import taichi as ti
 import torch
 
-from cdpr_ti.config import Config
 from cdpr_ti.sim.backend import init_taichi
-from cdpr_ti.sim.geometry import matrix_to_euler, pretension_for, quat_to_matrix
+from cdpr_ti.sim.geometry import matrix_to_euler, quat_to_matrix
 from cdpr_ti.sim.kernels import step_kernel
-from cdpr_ti.sim.model import INFEASIBLE, RUNNING, UNSTABLE, RobotModel
-
-
-def draw_anchors(cfg: Config, rng: np.random.Generator, count: int) -> np.ndarray:
-    """(count, n, 3) anchors drawn uniformly in a cube of edge ``randomization.cube_edge`` around nominal, m.
-
-    Planar robots are perturbed in x and z only.
-    """
-    nominal = np.asarray(cfg.mechanism.anchors, dtype=float)
-    half = 0.5 * cfg.randomization.cube_edge
-    offset = rng.uniform(-half, half, size=(count,) + nominal.shape)
-    if cfg.mechanism.dof == "planar":
-        offset[..., 1] = 0.0
-    return nominal + offset
+from cdpr_ti.sim.model import INFEASIBLE, RUNNING, UNSTABLE, RobotModel, RobotPhysics
 
 
 class BatchSim:
-    """A batch of ``num_envs`` robots sharing a configuration, each with its own anchors.
+    """A batch of robots sharing a :class:`RobotModel`, each with its own anchors, pretension and physics.
 
-    anchors: (N, n, 3) m, or None to draw them per ``cfg.randomization`` (infeasible draws are
-    redrawn or flagged per ``randomization.on_infeasible``; given anchors are only flagged).
+    anchors (N, n, 3) m; pretension (N, n) N, the rope tensions at Pos0 at rest; feasible (N,) bool, False for a
+    robot without a feasible pretension (kept frozen, status INFEASIBLE); physics (N robots; None: the model's
+    nominal k, c, mass and rope-law reading for all). arch 'cpu' | 'cuda' | 'auto'; precision 'f64' | 'f32'.
     """
 
-    def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None):
+    def __init__(self, model: RobotModel, anchors: np.ndarray, pretension: np.ndarray, feasible: np.ndarray,
+                 arch: str = "cpu", precision: str = "f64", fast_math: bool = False,
+                 physics: RobotPhysics | None = None):
+        num_envs = len(anchors)
         if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.cfg = cfg
+            raise ValueError(f"a batch needs at least one robot, got {num_envs}")
         self.num_envs = num_envs
-        self.model = RobotModel.from_config(cfg)
-        self.layout = self.model.layout
-        self.arch = init_taichi(cfg.simulation.arch, cfg.simulation.fast_math)
+        self.model = model
+        self.layout = model.layout
+        self.arch = init_taichi(arch, fast_math)
         self.device = torch.device("cuda" if self.arch == "cuda" else "cpu")
-        f64 = cfg.simulation.precision == "f64"
+        f64 = precision == "f64"
         self.dtype = torch.float64 if f64 else torch.float32
-        self._kernel = step_kernel(self.model, ti.f64 if f64 else ti.f32)
-        self.rng = np.random.default_rng(cfg.randomization.seed)
+        self._kernel = step_kernel(model, ti.f64 if f64 else ti.f32)
         self.state = torch.zeros((num_envs, self.layout.state_width), dtype=self.dtype, device=self.device)
         self.params = torch.zeros((num_envs, self.layout.params_width), dtype=self.dtype, device=self.device)
-        self._delta = torch.zeros((num_envs, self.model.num_cables), dtype=self.dtype, device=self.device)
-        self.anchors = np.zeros((num_envs, self.model.num_cables, 3))
-        self.pretension = np.zeros((num_envs, self.model.num_cables))
+        self._delta = torch.zeros((num_envs, model.num_cables), dtype=self.dtype, device=self.device)
+        self.anchors = np.zeros((num_envs, model.num_cables, 3))
+        self.pretension = np.zeros((num_envs, model.num_cables))
         self.feasible = np.zeros(num_envs, dtype=bool)
-        self.redraws = 0
-        if anchors is None:
-            self.redraw_anchors()
-        else:
-            self.set_anchors(anchors)
+        self.physics = RobotPhysics.nominal(model, num_envs)
+        self.set_robots(anchors, pretension, feasible, physics=physics)
         self.reset()
 
     # -- geometry ---------------------------------------------------------------------------------
-    def redraw_anchors(self, mask: np.ndarray | None = None) -> None:
-        """Draw new anchors for the robots in ``mask`` (all if None) with the seeded generator."""
-        idx = np.arange(self.num_envs) if mask is None else np.flatnonzero(mask)
-        anchors = draw_anchors(self.cfg, self.rng, len(idx))
-        pre = pretension_for(self.cfg.mechanism, anchors)
-        if self.cfg.randomization.on_infeasible == "redraw":
-            for _ in range(self.cfg.randomization.max_redraws):
-                bad = np.flatnonzero(~pre.feasible)
-                if len(bad) == 0:
-                    break
-                self.redraws += len(bad)
-                anchors[bad] = draw_anchors(self.cfg, self.rng, len(bad))
-                sub = pretension_for(self.cfg.mechanism, anchors[bad])
-                pre.tension[bad], pre.feasible[bad] = sub.tension, sub.feasible
-        self._install(idx, anchors, pre.tension, pre.feasible)
-
-    def set_anchors(self, anchors: np.ndarray, mask: np.ndarray | None = None) -> None:
-        """Install given anchors (M, n, 3) m for the robots in ``mask`` (all if None); infeasible ones are flagged."""
+    def set_robots(self, anchors: np.ndarray, pretension: np.ndarray, feasible: np.ndarray,
+                   mask: np.ndarray | None = None, physics: RobotPhysics | None = None) -> None:
+        """Install anchors (M, n, 3) m, pretension (M, n) N, feasibility (M,) and physics (M robots; None: the
+        model's nominal) for the robots in ``mask`` (all if None; M robots selected). Takes effect at their next
+        :meth:`reset`. The unstretched lengths use each robot's own stiffness: rest = L0 - f0 / k."""
         idx = np.arange(self.num_envs) if mask is None else np.flatnonzero(mask)
         anchors = np.asarray(anchors, dtype=float)
         expected = (len(idx), self.model.num_cables, 3)
         if anchors.shape != expected:
             raise ValueError(f"anchors must have shape {expected} (robots, ropes, xyz), got {anchors.shape}")
-        pre = pretension_for(self.cfg.mechanism, anchors)
-        self._install(idx, anchors, pre.tension, pre.feasible)
-
-    def _install(self, idx, anchors, tension, feasible) -> None:
+        feasible = np.asarray(feasible, dtype=bool)
+        physics = RobotPhysics.nominal(self.model, len(idx)) if physics is None else physics
+        if len(physics) != len(idx):
+            raise ValueError(f"physics is for {len(physics)} robots, the selection has {len(idx)}")
+        for name, value in (("stiffness", physics.stiffness), ("mass_scale", physics.mass_scale)):
+            if not (np.asarray(value) > 0).all():
+                raise ValueError(f"physics.{name} must be > 0 for every robot")
+        if not (np.asarray(physics.damping) >= 0).all():
+            raise ValueError("physics.damping must be >= 0 for every robot")
         self.anchors[idx] = anchors
-        self.pretension[idx] = np.where(feasible[:, None], tension, 0.0)
+        self.pretension[idx] = np.where(feasible[:, None], pretension, 0.0)
         self.feasible[idx] = feasible
         # Rope length at Pos0 and the unstretched length that gives the pretension there.
         rot0 = quat_to_matrix(self.model.quat0)
         points = self.model.com0 + self.model.attachments_com @ rot0.T  # (n, 3)
         length0 = np.linalg.norm(anchors - points, axis=-1)
-        rest = length0 - self.pretension[idx] / self.model.stiffness
-        params = np.concatenate([anchors.reshape(len(idx), -1), rest], axis=1)
+        rest = length0 - self.pretension[idx] / physics.stiffness[:, None]
+        params = np.concatenate([anchors.reshape(len(idx), -1), rest, physics.columns()], axis=1)
+        columns = self.physics.columns()
+        columns[idx] = physics.columns()
+        self.physics = RobotPhysics.from_columns(columns)
         self.params[torch.as_tensor(idx, device=self.device)] = torch.as_tensor(params, dtype=self.dtype, device=self.device)
 
     # -- dynamics ---------------------------------------------------------------------------------

@@ -2,8 +2,9 @@
 
 The algorithm is the one spelled out in :mod:`cdpr_ti.sim.reference` (the numpy reference), on the
 packed arrays of :mod:`cdpr_ti.sim.model`. Everything shared by the batch is baked into the kernel
-as compile-time constants; only ``state`` (N, 14 + 2n), ``params`` (N, 4n) and ``delta`` (N, n)
-cross the Python boundary. Pure numerics: no I/O, no allocation per call.
+as compile-time constants; the per-robot physics (k, c, mass scale, rope-law reading) is read from
+``params``. Only ``state`` (N, 14 + 2n), ``params`` (N, 4n + 4) and ``delta`` (N, n) cross the Python
+boundary. Pure numerics: no I/O, no allocation per call.
 """
 
 import math
@@ -22,9 +23,9 @@ def step_kernel(model: RobotModel, dtype):
     """The step kernel for this model and dtype, built once per process per distinct set of constants."""
     key = (
         dtype, model.num_cables, model.substeps, model.dt, model.control_period, model.integrator, model.length_profile,
-        model.damping_rate, model.rope_law, model.smooth_elongation, model.max_speed, model.mass, model.stiffness,
-        model.damping, model.linear_damping, model.angular_damping, tuple(model.axes), model.gravity.tobytes(),
-        model.inertia.tobytes(), model.attachments_com.tobytes(),
+        model.rope_law, model.smooth_elongation, model.max_speed, model.mass, model.linear_damping,
+        model.angular_damping, tuple(model.axes), model.gravity.tobytes(), model.inertia.tobytes(),
+        model.attachments_com.tobytes(),
     )
     if key not in _KERNELS:
         _KERNELS[key] = build_step_kernel(model, dtype)
@@ -36,16 +37,15 @@ def build_step_kernel(model: RobotModel, dtype):
     n, S = model.num_cables, model.substeps
     lay = model.layout
     D0, F0, ST = lay.D.start, lay.F.start, lay.STATUS
-    A0, R0 = lay.ANCHORS.start, lay.REST.start
+    A0, R0, P0 = lay.ANCHORS.start, lay.REST.start, lay.PHYSICS.start
     h = model.dt
     gh = {"rosenbrock2": GAMMA * h, "linear_implicit": h, "semi_implicit": 0.0}[model.integrator]
     method = model.integrator
     ramp = model.length_profile == "ramp"
-    total_rate = model.damping_rate == "elongation"
     smooth = model.rope_law == "smooth"
     inv_ts = 1.0 / model.control_period
     inv_substeps = 1.0 / S
-    m, k, c = model.mass, model.stiffness, model.damping
+    m = model.mass
     cl, ca = model.linear_damping, model.angular_damping
     g = [float(x) for x in model.gravity]
     inertia = [[float(x) for x in row] for row in model.inertia]
@@ -93,11 +93,14 @@ def build_step_kernel(model: RobotModel, dtype):
         return out * (ti.cast(1.0, dtype) / ti.sqrt(out.dot(out)))
 
     @ti.func
-    def evaluate(anchors: ti.template(), rest: ti.template(), d: ti.template(), d_rate: ti.template(), x, q, v, om):
+    def evaluate(anchors: ti.template(), rest: ti.template(), d: ti.template(), d_rate: ti.template(), x, q, v, om,
+                 k, c, ms, tr):
         """Generalized force Q (6), rope structure columns W (n x 6), and per-rope Jacobian terms.
 
-        Returns Q, W, f (n tensions), c_eff (n, damping of taut ropes), k_eff (n, stiffness of taut
-        ropes) and e_rate (n, total elongation rate incl. the winch speed).
+        k, c: this robot's rope stiffness and damping; ms its mass scale; tr 1 (damping on the total
+        elongation rate) or 0 (on dL/dt). Returns Q, W, f (n tensions), c_eff (n, damping of taut
+        ropes), k_eff (n, stiffness of taut ropes) and e_rate (n, total elongation rate incl. the
+        winch speed).
         """
         R = rotation(q)
         Rt = R.transpose()
@@ -116,43 +119,43 @@ def build_step_kernel(model: RobotModel, dtype):
             length_rate = -(u.dot(v) + tq.dot(om))
             elong = length - rest[i] + d[i]
             e_rate[i] = length_rate + d_rate[i]
-            rate = length_rate
-            if ti.static(total_rate):
-                rate = e_rate[i]
-            ci = ti.cast(c, dtype)
+            rate = length_rate + tr * d_rate[i]
+            ci = c
             if ti.static(smooth):
-                ci = ti.cast(c, dtype) * ti.min(ti.max(elong * ti.cast(inv_es, dtype), ti.cast(0.0, dtype)), ti.cast(1.0, dtype))
+                ci = c * ti.min(ti.max(elong * ti.cast(inv_es, dtype), ti.cast(0.0, dtype)), ti.cast(1.0, dtype))
             fi = ti.cast(0.0, dtype)
             if elong > 0:
-                fi = ti.max(ti.cast(k, dtype) * elong + ci * rate, ti.cast(0.0, dtype))
+                fi = ti.max(k * elong + ci * rate, ti.cast(0.0, dtype))
             if fi > 0:
                 c_eff[i] = ci
-                k_eff[i] = ti.cast(k, dtype)
+                k_eff[i] = k
             f[i] = fi
             for j in ti.static(range(3)):
                 W[i, j] = u[j]
                 W[i, 3 + j] = tq[j]
                 Q[j] += fi * u[j]
                 Q[3 + j] += fi * tq[j]
-        Iom = ti.cast(mat3(inertia), dtype) @ om
+        Iom = (ti.cast(mat3(inertia), dtype) @ om) * ms
         gyro = om.cross(Iom)
         for j in ti.static(range(3)):
-            Q[j] += ti.cast(m * g[j], dtype) - ti.cast(cl, dtype) * v[j]
+            Q[j] += ti.cast(m * g[j], dtype) * ms - ti.cast(cl, dtype) * v[j]
             Q[3 + j] += -gyro[j] - ti.cast(ca, dtype) * om[j]
         return Q, W, f, c_eff, k_eff, e_rate
 
     @ti.func
-    def mass_times(a: ti.template()) -> vec6:
+    def mass_times(a: ti.template(), ms) -> vec6:
         out = vec6(0.0)
         for j in ti.static(range(3)):
-            out[j] = ti.cast(m, dtype) * a[j]
+            out[j] = ti.cast(m, dtype) * ms * a[j]
             for jj in ti.static(range(3)):
-                out[3 + j] += ti.cast(inertia[j][jj], dtype) * a[3 + jj]
+                out[3 + j] += ti.cast(inertia[j][jj], dtype) * ms * a[3 + jj]
         return out
 
     @ti.func
-    def factor(W: ti.template(), c_eff: ti.template(), k_eff: ti.template()) -> mat6:
+    def factor(W: ti.template(), c_eff: ti.template(), k_eff: ti.template(), ms) -> mat6:
         """Cholesky factor L of M + sum_i (gh c_i + gh^2 k_i) w_i w_i^T + gh D_p (inactive axes -> identity).
+
+        M is the model's mass matrix times this robot's mass scale ms.
 
         The diagonal of the returned matrix holds 1 / L_jj, so that solves multiply instead of divide.
         """
@@ -163,9 +166,9 @@ def build_step_kernel(model: RobotModel, dtype):
                 for bb in ti.static(range(a + 1)):
                     A[a, bb] += alpha * W[i, a] * W[i, bb]
         for a in ti.static(range(3)):
-            A[a, a] += ti.cast(m + gh * cl, dtype)
+            A[a, a] += ti.cast(m, dtype) * ms + ti.cast(gh * cl, dtype)
             for bb in ti.static(range(a + 1)):
-                A[3 + a, 3 + bb] += ti.cast(inertia[a][bb] + (gh * ca if a == bb else 0.0), dtype)
+                A[3 + a, 3 + bb] += ti.cast(inertia[a][bb], dtype) * ms + ti.cast(gh * ca if a == bb else 0.0, dtype)
         L = mat6(0.0)
         for j in ti.static(range(6)):
             if ti.static(active[j]):
@@ -228,22 +231,23 @@ def build_step_kernel(model: RobotModel, dtype):
                 dd[i] = delta[r, i]
                 if ti.static(ramp):
                     d_rate[i] = dd[i] * ti.cast(inv_ts, dtype)
+            k, c, ms, tr = params[r, P0], params[r, P0 + 1], params[r, P0 + 2], params[r, P0 + 3]
             for s in range(S):
                 frac = ti.cast(1.0, dtype)
                 if ti.static(ramp):
                     frac = ti.cast(s, dtype) * ti.cast(inv_substeps, dtype)
                 d = d0 + dd * frac
                 nu = ti.Vector([v[0], v[1], v[2], om[0], om[1], om[2]], dt=dtype)
-                Q, W, _f, c_eff, k_eff, e_rate = evaluate(anchors, rest, d, d_rate, x, q, v, om)
+                Q, W, _f, c_eff, k_eff, e_rate = evaluate(anchors, rest, d, d_rate, x, q, v, om, k, c, ms, tr)
                 if ti.static(method == "semi_implicit"):
-                    Lm = factor(W, c_eff, k_eff)  # gh = 0: the mass matrix alone
+                    Lm = factor(W, c_eff, k_eff, ms)  # gh = 0: the mass matrix alone
                     dv, dw = split(solve(Lm, Q))
                     v += ti.cast(h, dtype) * dv
                     om += ti.cast(h, dtype) * dw
                     x += ti.cast(h, dtype) * v
                     q = rotate(q, ti.cast(h, dtype) * om)
                 else:
-                    Lm = factor(W, c_eff, k_eff)
+                    Lm = factor(W, c_eff, k_eff, ms)
                     b1 = solve(Lm, Q + ti.cast(gh, dtype) * (W.transpose() @ (k_eff * e_rate)))
                     if ti.static(method == "linear_implicit"):
                         dv, dw = split(b1)
@@ -261,10 +265,10 @@ def build_step_kernel(model: RobotModel, dtype):
                         d2 = d0 + dd
                         if ti.static(ramp):
                             d2 = d + dd * ti.cast(inv_substeps, dtype)
-                        Q2, _W2, _f2, _c2, _k2, _e2 = evaluate(anchors, rest, d2, d_rate, x2, q2, v2, om2)
+                        Q2, _W2, _f2, _c2, _k2, _e2 = evaluate(anchors, rest, d2, d_rate, x2, q2, v2, om2, k, c, ms, tr)
                         r_a = nu2 - ti.cast(2.0, dtype) * a1
                         kterm = W.transpose() @ (k_eff * (d_rate + W @ r_a))
-                        b2 = solve(Lm, Q2 - ti.cast(2.0, dtype) * mass_times(b1) - ti.cast(gh, dtype) * kterm)
+                        b2 = solve(Lm, Q2 - ti.cast(2.0, dtype) * mass_times(b1, ms) - ti.cast(gh, dtype) * kterm)
                         a2 = r_a + ti.cast(gh, dtype) * b2
                         ax, aw = split(ti.cast(1.5, dtype) * a1 + ti.cast(0.5, dtype) * a2)
                         bv, bw = split(ti.cast(1.5, dtype) * b1 + ti.cast(0.5, dtype) * b2)
@@ -284,7 +288,7 @@ def build_step_kernel(model: RobotModel, dtype):
                 state[r, ST] = UNSTABLE
             else:
                 d = d0 + dd
-                _Q, _W, f, _c, _k, _e = evaluate(anchors, rest, d, d_rate, x, q, v, om)
+                _Q, _W, f, _c, _k, _e = evaluate(anchors, rest, d, d_rate, x, q, v, om, k, c, ms, tr)
                 for i in ti.static(range(n)):
                     state[r, F0 + i] = f[i]
                     state[r, D0 + i] = d[i]

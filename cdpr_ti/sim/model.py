@@ -1,4 +1,4 @@
-"""The numbers a simulator step needs, derived once from a :class:`Config`, and the packed array layout.
+"""The numbers a simulator step needs (built from a configuration by :func:`cdpr_ti.envs.robots.robot_model`) and the packed array layout.
 
 State per robot, one row of ``state`` (N, state_width):
 ``[x (3) | q (4) | v (3) | omega (3) | d (n) | f (n) | status (1)]`` with x the centre-of-mass position
@@ -7,9 +7,12 @@ velocity (m/s, world), omega the angular velocity (rad/s, platform axes), d the 
 command (m reeled in since reset), f the rope tensions at the end of the last step (N) and status
 (0 running, 1 frozen after a numerical blow-up, 2 frozen because no feasible pretension exists).
 
-Parameters per robot, one row of ``params`` (N, 4 n): ``[anchors (3 n, row-major) | rest (n)]`` where
-``rest_i = L0_i - f0_i / k`` is the unstretched length at d = 0, so that the elongation is
-``e_i = L_i - rest_i + d_i`` (Eq. 3, with d reeled in counted positive).
+Parameters per robot, one row of ``params`` (N, 4 n + 4):
+``[anchors (3 n, row-major) | rest (n) | k | c | mass scale | total rate]`` where ``rest_i = L0_i - f0_i / k``
+is the unstretched length at d = 0, so that the elongation is ``e_i = L_i - rest_i + d_i`` (Eq. 3, with d
+reeled in counted positive); k the rope stiffness (N/m), c the rope damping (N s/m), the mass scale multiplies
+the model's platform mass and inertia, and total rate is 1 where the rope damping acts on the total elongation
+rate de/dt = dL/dt + dd/dt (winch speed included), 0 where it acts on dL/dt alone (see :class:`RobotPhysics`).
 """
 
 from __future__ import annotations
@@ -18,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_ti.sim.geometry import active_axes, euler_to_matrix, matrix_to_quat
 
 RUNNING, UNSTABLE, INFEASIBLE = 0, 1, 2
 
@@ -59,13 +61,54 @@ class Layout:
         return slice(3 * self.n, 4 * self.n)
 
     @property
+    def PHYSICS(self) -> slice:
+        """k, c, mass scale, total-rate flag (see :class:`RobotPhysics`)."""
+        return slice(4 * self.n, 4 * self.n + 4)
+
+    @property
     def params_width(self) -> int:
-        return 4 * self.n
+        return 4 * self.n + 4
+
+
+@dataclass(frozen=True)
+class RobotPhysics:
+    """Per-robot physics, each an (N,) array: rope stiffness k (N/m), rope damping c (N s/m), platform mass and
+    inertia as a multiple of the model's (mass_scale), and the rope-law reading (total_rate True: damping on the
+    total elongation rate, winch speed included; False: on dL/dt)."""
+
+    stiffness: np.ndarray
+    damping: np.ndarray
+    mass_scale: np.ndarray
+    total_rate: np.ndarray
+
+    @classmethod
+    def nominal(cls, model: "RobotModel", count: int) -> "RobotPhysics":
+        """``count`` robots with the model's own k, c, mass and reading."""
+        return cls(np.full(count, float(model.stiffness)), np.full(count, float(model.damping)), np.ones(count),
+                   np.full(count, model.damping_rate == "elongation"))
+
+    @classmethod
+    def from_columns(cls, columns: np.ndarray) -> "RobotPhysics":
+        """From the (N, 4) ``params[:, layout.PHYSICS]`` block."""
+        columns = np.asarray(columns, dtype=float)
+        return cls(columns[:, 0], columns[:, 1], columns[:, 2], columns[:, 3] > 0.5)
+
+    def columns(self) -> np.ndarray:
+        """(N, 4) block for ``params[:, layout.PHYSICS]``."""
+        return np.stack([self.stiffness, self.damping, self.mass_scale, self.total_rate.astype(float)], axis=1)
+
+    def __len__(self) -> int:
+        return len(self.stiffness)
+
+    def select(self, index) -> "RobotPhysics":
+        """The robots at ``index`` (an index array or a boolean mask)."""
+        return RobotPhysics(self.stiffness[index], self.damping[index], self.mass_scale[index], self.total_rate[index])
 
 
 @dataclass(frozen=True)
 class RobotModel:
-    """Everything shared by all robots of a batch (only the anchors and pretension differ per robot)."""
+    """Everything shared by all robots of a batch. Per robot: anchors, pretension and :class:`RobotPhysics`, whose
+    defaults are this model's stiffness, damping, mass and damping_rate."""
 
     num_cables: int
     axes: tuple[int, ...]  # active generalized coordinates among (x, y, z, rx, ry, rz)
@@ -74,15 +117,15 @@ class RobotModel:
     attachments_com: np.ndarray  # (n, 3) m, attachment points relative to the centre of mass, platform axes
     center_of_mass: np.ndarray  # (3,) m, platform frame
     gravity: np.ndarray  # (3,) m/s^2
-    stiffness: float  # N/m
-    damping: float  # N s/m
+    stiffness: float  # N/m, nominal (per robot: RobotPhysics)
+    damping: float  # N s/m, nominal
     linear_damping: float  # N s/m
     angular_damping: float  # N m s/rad
     control_period: float  # s
     substeps: int
     integrator: str
     length_profile: str
-    damping_rate: str
+    damping_rate: str  # nominal reading: 'elongation' (total rate) | 'geometric' (dL/dt)
     rope_law: str
     smooth_elongation: float  # m
     max_speed: float  # m/s and rad/s
@@ -96,33 +139,3 @@ class RobotModel:
     @property
     def dt(self) -> float:
         return self.control_period / self.substeps
-
-    @classmethod
-    def from_config(cls, cfg) -> "RobotModel":
-        mech, sim = cfg.mechanism, cfg.simulation
-        pose0 = np.asarray(mech.initial_pose, dtype=float)
-        rot0 = euler_to_matrix(pose0[3:])
-        com = np.asarray(mech.center_of_mass, dtype=float)
-        return cls(
-            num_cables=mech.num_cables,
-            axes=active_axes(mech.dof),
-            mass=mech.mass,
-            inertia=np.asarray(mech.inertia, dtype=float),
-            attachments_com=np.asarray(mech.attachments, dtype=float) - com,
-            center_of_mass=com,
-            gravity=np.asarray(mech.gravity, dtype=float),
-            stiffness=mech.rope_stiffness,
-            damping=mech.rope_damping,
-            linear_damping=mech.platform_linear_damping,
-            angular_damping=mech.platform_angular_damping,
-            control_period=cfg.environment.control_period,
-            substeps=sim.substeps,
-            integrator=sim.integrator,
-            length_profile=sim.length_profile,
-            damping_rate=sim.damping_rate,
-            rope_law=sim.rope_law,
-            smooth_elongation=sim.smooth_elongation,
-            max_speed=sim.max_speed,
-            com0=pose0[:3] + rot0 @ com,
-            quat0=matrix_to_quat(rot0),
-        )

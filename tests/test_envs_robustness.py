@@ -1,0 +1,175 @@
+"""Per-robot physics randomization, sensors (noise, delay) in the task, and the robustness grid."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cdpr_ti import load_config
+from cdpr_ti.apps.baselines import ModelBasedController
+from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
+from cdpr_ti.apps.robustness import GridAxes, drive_cells, tiled
+from cdpr_ti.envs.robots import RobotSampler, draw_anchors, make_sim
+from cdpr_ti.envs.sensors import SensorSettings
+from cdpr_ti.envs.task import DriveTask, compensator_command
+
+RANDOM_PHYSICS = {
+    "randomization.physics.stiffness": [5e3, 2e4], "randomization.physics.damping": [100.0, 1000.0],
+    "randomization.physics.mass": [4.0, 9.0], "randomization.physics.target_pretension": [15.0, 30.0],
+    "randomization.physics.total_rate_share": 0.5,
+}
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_config(preset="paper")
+
+
+def test_physics_draws_stay_in_their_ranges_and_pretension_balances_each_robots_own_weight():
+    cfg = load_config(preset="paper", overrides=RANDOM_PHYSICS)
+    robots = RobotSampler(cfg).draw(400)
+    phys, mech = robots.physics, cfg.mechanism
+    assert robots.feasible.all()
+    assert (phys.stiffness >= 5e3).all() and (phys.stiffness <= 2e4).all()
+    assert (phys.damping >= 100).all() and (phys.damping <= 1000).all()
+    mass = phys.mass_scale * mech.mass
+    assert (mass >= 4).all() and (mass <= 9).all()
+    # log-uniform: the median of k sits near the geometric mean of the range (1e4), not the arithmetic (1.25e4)
+    assert abs(np.log(np.median(phys.stiffness) / 1e4)) < 0.12
+    assert 0.4 < phys.total_rate.mean() < 0.6
+    # Independent check of the pretension: the ropes' pull at Pos0 cancels each robot's own weight.
+    points = np.asarray(mech.attachments) + np.asarray(mech.initial_pose[:3])
+    u = robots.anchors - points
+    u /= np.linalg.norm(u, axis=-1, keepdims=True)
+    force = (robots.pretension[..., None] * u).sum(1)
+    np.testing.assert_allclose(force, np.stack([np.zeros(400), np.zeros(400), mass * 9.81], 1), atol=1e-7)
+
+
+def test_physics_randomization_off_draws_the_same_anchors_as_before(paper):
+    drawn = RobotSampler(paper, seed=4).draw(64)
+    np.testing.assert_array_equal(drawn.anchors[:10], draw_anchors(paper, np.random.default_rng(4), 64)[:10])
+    assert (drawn.physics.stiffness == paper.mechanism.rope_stiffness).all()
+    assert (drawn.physics.damping == paper.mechanism.rope_damping).all()
+    assert (drawn.physics.mass_scale == 1.0).all() and not drawn.physics.total_rate.any()
+
+
+def test_randomized_robots_rest_at_pos0_and_get_new_physics_each_episode():
+    cfg = load_config(preset="paper", overrides={**RANDOM_PHYSICS, "randomization.redraw": "reset"})
+    task = DriveTask(cfg, 16)
+    task.reset(seed=3)
+    before = task.sim.physics.stiffness.copy()
+    p0 = task.sim.position
+    for _ in range(40):
+        task.step(np.zeros((16, 8)))
+    assert np.abs(task.sim.position - p0).max() < 1e-6  # each robot's rest length uses its own k and mass
+    task.reset(np.arange(16) < 8)
+    after = task.sim.physics.stiffness
+    assert (after[:8] != before[:8]).all() and (after[8:] == before[8:]).all()
+
+
+def _free_config(paper):
+    """No compensator, training termination: the sensors cannot change the dynamics."""
+    return load_config(preset="paper", overrides={"compensator.mode": "off", "environment.termination": "train"})
+
+
+def test_delayed_measurements_are_the_true_state_of_earlier_steps(paper):
+    cfg = _free_config(paper)
+    anchors = evaluation_anchors(cfg, 4, 1)
+    exact = DriveTask(cfg, 4, anchors=anchors)
+    late = DriveTask(cfg, 4, anchors=anchors, sensors=SensorSettings(
+        np.zeros(4), np.zeros(4), np.zeros(4), np.array([0, 1, 2, 2]), np.array([2, 0, 1, 2])))
+    exact.reset(), late.reset()
+    rng = np.random.default_rng(0)
+    poses, tensions = [exact.pose()], [exact.sim.tension]
+    for t in range(6):
+        a = rng.uniform(-0.3, 0.3, (4, 8))
+        exact.step(a), late.step(a)
+        poses.append(exact.pose()), tensions.append(exact.sim.tension)
+        for r, (dp, dt) in enumerate(zip([0, 1, 2, 2], [2, 0, 1, 2])):
+            np.testing.assert_array_equal(late.measured_pose[r], poses[max(t + 1 - dp, 0)][r])
+            np.testing.assert_array_equal(late.measured_tension[r], tensions[max(t + 1 - dt, 0)][r])
+    np.testing.assert_array_equal(late.sim.state.numpy(), exact.sim.state.numpy())
+
+
+def test_sensor_noise_has_the_configured_spread(paper):
+    cfg = load_config(preset="paper", overrides={"environment.sensors.pose_noise_mm": 2.0,
+                                                 "environment.sensors.pose_noise_deg": 0.5,
+                                                 "environment.sensors.tension_noise": 0.7})
+    task = DriveTask(cfg, 400, anchors=evaluation_anchors(cfg, 400, 2))
+    task.reset()
+    task.step(np.zeros((400, 8)))
+    pose_err = task.measured_pose - task.pose()
+    tension_err = task.measured_tension - task.sim.tension
+    np.testing.assert_allclose(pose_err[:, :3].std(), 2e-3, rtol=0.06)
+    np.testing.assert_allclose(pose_err[:, 3:].std(), np.deg2rad(0.5), rtol=0.06)
+    np.testing.assert_allclose(tension_err.std(), 0.7, rtol=0.05)
+    assert abs(tension_err.mean()) < 0.03
+
+
+def test_exact_sensors_leave_the_drive_as_the_bare_simulator_with_compensator(paper):
+    """Without noise and delay the task is the simulator driven by action * bound + compensator(true tension)."""
+    cfg = drive_config(paper)
+    anchors = evaluation_anchors(cfg, 6, 5)
+    task = DriveTask(cfg, 6, anchors=anchors)
+    task.reset()
+    sim = make_sim(cfg, 6, anchors=anchors)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (6, 8))
+        task.step(a)
+        sim.step(a * cfg.environment.action_bound + compensator_command(cfg, sim.tension))
+    np.testing.assert_array_equal(task.sim.state.numpy(), sim.state.numpy())
+
+
+def test_compensator_acts_on_the_delayed_tension(paper):
+    cfg = drive_config(paper)
+    anchors = evaluation_anchors(cfg, 2, 5)
+    task = DriveTask(cfg, 2, anchors=anchors, sensors=SensorSettings.uniform(2, tension_delay=1))
+    task.reset()
+    seen = []
+    for _ in range(5):
+        seen.append(task.sim.tension)
+        _, _, _, info = task.step(np.full((2, 8), -1.0))  # pay out: tensions fall, the compensator reels in
+    expected = -cfg.environment.action_bound + compensator_command(cfg, seen[-2])
+    np.testing.assert_allclose(info["delta"], expected)
+
+
+def test_grid_cells_batched_in_one_simulation_match_separate_drives():
+    """Two cells (k, c, reading, delay) in one batch against drive() of configurations with those values."""
+    base = load_config(preset="paper", overrides={"environment.episode_duration": 1.0})
+    dcfg = drive_config(base)
+    anchors = evaluation_anchors(dcfg, 3, 9)
+    cells = [dict(reading="elongation", damping=300.0, stiffness=5e3, sensors="none", delay=2),
+             dict(reading="geometric", damping=100.0, stiffness=2e4, sensors="none", delay=1)]
+    true_plan = lambda cfg: ModelBasedController(cfg, anchors, cfg.environment.target, 0.002)  # noqa: E731
+    rows = drive_cells(dcfg, tiled(true_plan(dcfg), len(cells)), anchors, cells)
+    for cell, row in zip(cells, rows):
+        alone = load_config(preset="paper", overrides={
+            "environment.episode_duration": 1.0, "mechanism.rope_stiffness": cell["stiffness"],
+            "mechanism.rope_damping": cell["damping"], "simulation.damping_rate": cell["reading"],
+            "environment.sensors.pose_delay": cell["delay"], "environment.sensors.tension_delay": cell["delay"]})
+        acfg = drive_config(alone)
+        # The baseline plans with the evaluation's belief (nominal k, c, reading), as in the batch.
+        q = quality(drive(acfg, true_plan(dcfg), anchors), acfg.environment.target)
+        for key in ("valid_fraction", "short_drives", "directionality", "progress"):
+            assert row[key] == pytest.approx(q[key], abs=1e-9), key
+
+
+def test_robustness_command_writes_table_json_and_png(tmp_path):
+    from cli.main import app
+
+    runner = CliRunner()
+    bad = runner.invoke(app, ["robustness", "--preset", "paper", "--readings", "geometric,literal"])
+    assert bad.exit_code == 2 and "--readings" in bad.output
+    result = runner.invoke(app, [
+        "robustness", "--preset", "paper", "--robots", "2", "--damping", "300", "--stiffness", "10000",
+        "--sensors", "noisy", "--delays", "0,1", "--set", "evaluation.baseline_speeds=[0.002]",
+        "--set", "environment.episode_duration=0.5", "--json", str(tmp_path / "g.json"), "--png", str(tmp_path / "g.png")])
+    assert result.exit_code == 0, result.output
+    data = json.loads((tmp_path / "g.json").read_text())
+    assert len(data["rows"]) == 2 * 2 * 2  # 2 baselines x 2 readings x 2 delays
+    assert {r["delay"] for r in data["rows"]} == {0, 1}
+    assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"
+    assert "Robustness grid" in result.output
+    assert GridAxes().cells().__len__() == 108
