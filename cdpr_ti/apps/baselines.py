@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from cdpr_ti.apps.planner import PlannedController, compensator_floor, rope_commands
 from cdpr_ti.config import Config
-from cdpr_ti.envs.task import DriveTask, compensator_active
-from cdpr_ti.sim.geometry import rope_lengths, tension_distribution
+from cdpr_ti.sim.geometry import rope_lengths
 
 PLAN_POINTS = 51  # poses on the straight line where rope lengths are computed (interpolated between)
-TENSION_EVERY = 4  # control steps between tension-distribution solves (interpolated between)
 RAMP_TIME = 0.25  # s to reach (and to leave) the cruise speed: a trapezoidal speed profile along the line
 
 
@@ -52,8 +51,7 @@ def plan_rope_commands(cfg: Config, believed_anchors: np.ndarray, target, speed:
     mech, env = cfg.mechanism, cfg.environment
     believed = np.asarray(believed_anchors, dtype=float)
     R, n = believed.shape[:2]
-    T, Ts, k, c = env.max_steps, env.control_period, mech.rope_stiffness, mech.rope_damping
-    geometric = cfg.simulation.damping_rate == "geometric"
+    T, Ts = env.max_steps, env.control_period
     pose0 = np.asarray(mech.initial_pose, dtype=float)
     line = np.asarray(target, dtype=float) - pose0[:3]
 
@@ -67,48 +65,21 @@ def plan_rope_commands(cfg: Config, believed_anchors: np.ndarray, target, speed:
     arc = np.concatenate([np.zeros((R, 1)), np.cumsum(np.abs(np.diff(grid_lengths, axis=1)).max(axis=2), axis=1)], axis=1)
     frac = np.stack([np.interp(trapezoid(arc[r, -1], speed, RAMP_TIME / Ts, T), arc[r], grid) for r in range(R)])  # (R, T+1)
 
-    solve_at = np.unique(np.r_[np.arange(0, T + 1, TENSION_EVERY), T])
-    flat_anchors = np.repeat(believed, len(solve_at), 0)
-    flat_poses = poses_at(frac[:, solve_at].reshape(-1))
-    L = rope_lengths(mech, np.repeat(believed, T + 1, 0), poses_at(frac.reshape(-1))).reshape(R, T + 1, n)
-    rate = np.gradient(L, Ts, axis=1)  # dL/dt along the plan, m/s
-    rate[:, 0] = 0.0  # the robot starts at rest
-    # Plan every rope above the compensator's set point when it runs, so that it only acts on model errors.
+    poses = poses_at(frac.reshape(-1)).reshape(R, T + 1, 6)
+    # Plan every rope above the compensator's set point when it runs, so that it only acts on model errors
     # (raised gradually over the speed ramp, from the pretension's floor at Pos0).
-    floor = np.full(len(solve_at), mech.tension_min + mech.pretension_margin)
-    if compensator_active(cfg):
-        raised = max(floor[0], cfg.compensator.set_point + mech.pretension_margin)
-        floor += (raised - floor) * np.minimum(solve_at * Ts / RAMP_TIME, 1.0)
-    lower = np.broadcast_to(np.tile(floor, R)[:, None], (R * len(solve_at), n))
-    if geometric:
-        lower = lower + (c * np.maximum(rate[:, solve_at], 0.0)).reshape(-1, n)
-    dist = tension_distribution(mech, flat_anchors, flat_poses, lower=lower)
-    feasible = dist.feasible.reshape(R, len(solve_at))
-    f_knots = np.nan_to_num(dist.tension).reshape(R, len(solve_at), n)
-    f = np.stack([np.stack([np.interp(np.arange(T + 1), solve_at, f_knots[r, :, i]) for i in range(n)], -1) for r in range(R)])
-    rest = L - (f - (c * rate if geometric else 0.0)) / k
-    # Stop (hold the last commanded lengths) from the first pose where the believed model has no solution.
-    stop = np.where(feasible.all(axis=1), T + 1, solve_at[np.argmin(feasible, axis=1)])
-    for r in range(R):
-        if stop[r] <= T:
-            rest[r, max(stop[r] - TENSION_EVERY, 0):] = rest[r, max(stop[r] - TENSION_EVERY, 0)]
-    return rest[:, :-1] - rest[:, 1:]  # reeling in shortens the unstretched length
+    base = mech.tension_min + mech.pretension_margin
+    floor = base + (compensator_floor(cfg) - base) * np.minimum(np.arange(T + 1) * Ts / RAMP_TIME, 1.0)
+    return rope_commands(cfg, believed, poses, np.broadcast_to(floor, (R, T + 1)))
 
 
-class ModelBasedController:
-    """Plays precomputed rope commands (R, T, n) m as normalized actions (the compensator, if on, adds to them).
-
-    ``believed_anchors`` (R, n, 3), or (1, n, 3) for one belief shared by all robots (e.g. the nominal anchors).
-    """
+class ModelBasedController(PlannedController):
+    """Drives the straight line to ``target`` at ``speed`` m/step under ``believed_anchors`` (R, n, 3), or (1, n, 3)
+    for one belief shared by all robots (e.g. the nominal anchors)."""
 
     def __init__(self, cfg: Config, believed_anchors: np.ndarray, target, speed: float):
         if speed > cfg.environment.action_bound:
             raise ValueError(
                 f"evaluation.baseline_speeds: {speed} m/step exceeds environment.action_bound = {cfg.environment.action_bound} m"
             )
-        # The tension and damping terms can add a little to ``speed``; a step beyond the action bound is clipped.
-        commands = plan_rope_commands(cfg, believed_anchors, target, speed)
-        self.actions = np.clip(commands / cfg.environment.action_bound, -1.0, 1.0)
-
-    def __call__(self, task: DriveTask, step: int) -> np.ndarray:
-        return np.broadcast_to(self.actions[:, step], (task.num_envs, self.actions.shape[2]))
+        super().__init__(cfg, plan_rope_commands(cfg, believed_anchors, target, speed))

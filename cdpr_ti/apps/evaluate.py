@@ -218,6 +218,17 @@ def evaluate(
         s = DriveSet(drives=drives, **meta)
         s.metrics = drive_metrics(drives, s.target, cfg.mechanism, s.frame_yaw_deg)
         sets.append(s)
+    if cfg.identification.evaluate_planner and agents:
+        from cdpr_ti.apps.identify import planner_baselines
+
+        if on_progress:
+            on_progress(len(jobs), len(jobs) + 1, "planner: identify from the agents' drives, then drive")
+        own = [(s.label, s.target, s.drives) for s in sets if s.group == "agent"]
+        for group, label, kind, target, drives in planner_baselines(cfg, anchors, own):
+            s = DriveSet(group=group, label=label, kind=kind, target=target, compensator=True, frame_yaw_deg=0.0,
+                         speed=cfg.identification.planner.speed, drives=drives)
+            s.metrics = drive_metrics(drives, target, cfg.mechanism)
+            sets.append(s)
     if on_progress:
         on_progress(len(jobs), len(jobs), "done")
     groups: dict[str, dict] = {}

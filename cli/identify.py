@@ -1,0 +1,234 @@
+"""`cdpr-ti identify` (a robot's geometry from its drives) and `cdpr-ti reconstruct` (drive, identify, hand over)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.markup import escape
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from cli.common import (
+    ConfigOpt,
+    PresetOpt,
+    SetOpt,
+    check_output_path,
+    err,
+    fail,
+    load_agent,
+    out,
+    resolve,
+)
+
+
+def _progress(label: str) -> Progress:
+    return Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True)
+
+
+def _load_sets(files: list[Path], only: list[str] | None, overrides: list[str] | None):
+    """Config of the first file (with overrides) and the (meta, Drives) of all files, filtered by label/group."""
+    from cdpr_ti.apps.evaluate import load_trajectories
+    from cdpr_ti.config import ConfigError, make_config
+
+    cfg, sets = None, []
+    for path in files:
+        if not path.is_file():
+            fail([("DRIVES", f"{path} does not exist (write it with 'cdpr-ti evaluate --trajectories' or 'cdpr-ti rig drive')")])
+        try:
+            file_cfg, file_sets = load_trajectories(path)
+        except (ValueError, KeyError, OSError) as e:
+            fail([("DRIVES", f"{path} is not a trajectory file: {e}")])
+        except ConfigError as e:
+            fail([(f"{path}: {p}", m) for p, m in e.problems])
+        if cfg is None:
+            cfg = file_cfg
+        elif file_cfg.mechanism.num_cables != cfg.mechanism.num_cables:
+            fail([("DRIVES", f"{path} has {file_cfg.mechanism.num_cables} ropes, {files[0]} {cfg.mechanism.num_cables}")])
+        sets += file_sets
+    if only:
+        sets = [(m, d) for m, d in sets if any(o in m.get("label", "") or o == m.get("group") for o in only)]
+        if not sets:
+            fail([("--only", f"no drive has a label containing or a group equal to {', '.join(only)}")])
+    try:
+        cfg = make_config(cfg, overrides=overrides or [])
+    except ConfigError as e:
+        fail(e.problems)
+    counts = {len(d.anchors) for _, d in sets}
+    if len(counts) > 1:
+        fail([("DRIVES", f"the drives hold different numbers of robots ({sorted(counts)}); give drives of the same robots")])
+    return cfg, sets
+
+
+def _anchor_table(result, title: str) -> Table:
+    t = Table(title=title, title_justify="left")
+    truth = result.true_anchors is not None
+    for col in ["rope", "A x m", "A y m", "A z m", "std x,y,z mm", "rest m", "std mm", "resid mm"] + (["error mm"] if truth else []):
+        t.add_column(col, justify="right")
+    for i, (a, s) in enumerate(zip(result.anchors, result.anchor_std)):
+        row = [str(i + 1), *(f"{v:+.4f}" for v in a), ", ".join(f"{v * 1e3:.2f}" for v in s), f"{result.rest[i]:.4f}",
+               f"{result.rest_std[i] * 1e3:.2f}", f"{result.rope_rms[i] * 1e3:.3f}"]
+        if truth:
+            row.append(f"{result.anchor_error[i] * 1e3:.2f}")
+        t.add_row(*row)
+    return t
+
+
+def _print_result(result, notes: list[str], title: str) -> None:
+    out.print(_anchor_table(result, title))
+    line = (f"{result.points} points; kinematic residual rms {result.kinematic_rms * 1e3:.3f} mm; whitened residual sigma "
+            f"{result.residual_sigma:.2f} (1: noise model fits); condition {result.condition:.3g}")
+    if np.isfinite(result.force_rms):
+        line += f"; force-balance residual rms {result.force_rms:.2f} N"
+    if result.stiffness_std:
+        line += f"; stiffness {result.stiffness:.5g} +- {result.stiffness_std:.3g} N/m"
+    out.print(line)
+    for note in notes:
+        out.print(f"[dim]note: {escape(note)}[/]")
+    for w in result.warnings:
+        out.print(f"[yellow]warning[/]: {escape(w)}")
+
+
+def _print_stats(stats: dict, title: str) -> None:
+    if not stats:
+        return
+    t = Table(title=title, title_justify="left")
+    for col in ("robots", "median mm", "p95 mm", "worst mm", "|err| < 2 std"):
+        t.add_column(col, justify="right")
+    t.add_row(str(stats["robots"]), f"{stats['median_mm']:.2f}", f"{stats['p95_mm']:.2f}", f"{stats['worst_mm']:.2f}",
+              f"{stats['coverage_2std']:.1%}")
+    out.print(t)
+
+
+def identify(
+    drives: Annotated[list[Path], typer.Argument(help="Trajectory files (.npz) of drives of the same robot(s).")],
+    output: Annotated[Path | None, typer.Option("--output", "-o", help="Write the identified [mechanism] as TOML "
+                                                   "(several robots: one file each, NAME_<robot>.toml).")] = None,
+    robot: Annotated[int | None, typer.Option("--robot", help="Identify only this robot index (default: all).")] = None,
+    only: Annotated[list[str] | None, typer.Option("--only", help="Use only drives whose label contains this text "
+                                                      "or whose group is this (repeatable).")] = None,
+    add_noise: Annotated[bool, typer.Option("--add-noise", help="Add identification.noise to the drives first "
+                                            "(simulated drives).")] = False,
+    set_: SetOpt = None,
+):
+    """Identify anchors and rope offsets by least squares from drives; a table, warnings and a robot TOML."""
+    from cdpr_ti.apps.identify import (
+        error_stats,
+        identify_robot,
+        mechanism_toml,
+        robot_drives,
+    )
+    from cdpr_ti.apps.measurement import add_noise as noisy
+    from cdpr_ti.atomic import atomic_write_bytes
+
+    check_output_path("--output", output)
+    cfg, sets = _load_sets(drives, only, set_)
+    count = len(sets[0][1].anchors)
+    if robot is not None and not 0 <= robot < count:
+        fail([("--robot", f"must be in 0..{count - 1} (the drives hold {count} robots), got {robot}")])
+    if add_noise:
+        sets = [(m, noisy(d, cfg.identification.noise, seed=cfg.identification.noise.seed + k)) for k, (m, d) in enumerate(sets)]
+    robots = [robot] if robot is not None else list(range(count))
+    results = []
+    with _progress("identify") as bar:
+        task = bar.add_task("identify", total=len(robots), info="")
+        for r in robots:
+            own, truth, notes = robot_drives(sets, r)
+            if not own or all(int(d.valid_steps[0]) == 0 for d in own):
+                results.append((r, None, notes + ["no valid points"]))
+            else:
+                results.append((r, identify_robot(cfg, own, truth), notes))
+            bar.update(task, advance=1, info=f"robot {r}")
+    source = ", ".join(p.name for p in drives)
+    if len(robots) == 1:
+        r, result, notes = results[0]
+        if result is None:
+            fail([("DRIVES", f"robot {r} has no valid points to identify from")])
+        _print_result(result, notes, f"Identified robot {r} from {len(robot_drives(sets, r)[0])} drives ({escape(source)})")
+    else:
+        t = Table(title=f"Identified {len(robots)} robots from {escape(source)}", title_justify="left")
+        for col in ("robot", "points", "resid mm", "sigma", "max std mm", "max error mm", "warnings"):
+            t.add_column(col, justify="right")
+        for r, res, notes in results:
+            if res is None:
+                t.add_row(str(r), "0", "", "", "", "", "no valid points")
+                continue
+            e = res.anchor_error
+            t.add_row(str(r), str(res.points), f"{res.kinematic_rms * 1e3:.3f}", f"{res.residual_sigma:.2f}",
+                      f"{res.anchor_std.max() * 1e3:.2f}", "" if e is None else f"{e.max() * 1e3:.2f}", str(len(res.warnings)))
+        out.print(t)
+    _print_stats(error_stats([res for _, res, _ in results if res is not None]), "Anchor position error vs the true anchors")
+    if output:
+        for r, res, _ in results:
+            if res is None:
+                continue
+            path = output if len(robots) == 1 else output.with_name(f"{output.stem}_{r}{output.suffix or '.toml'}")
+            atomic_write_bytes(path, mechanism_toml(cfg, res, f"{source}, robot {r}").encode())
+            out.print(f"wrote {escape(str(path))}  (use it with --config {escape(str(path))})")
+
+
+def reconstruct(
+    runs: Annotated[list[Path] | None, typer.Argument(help="Run directories of the agents that drive (none: the "
+                                                       "planner with the nominal geometry toward the paper's targets).")] = None,
+    preset: PresetOpt = None,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    robots: Annotated[int, typer.Option(help="Simulated robots with unknown anchors (seed evaluation.seed).")] = 20,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the numbers as JSON here.")] = None,
+):
+    """The whole loop on simulated robots: drive, add sensor noise, identify, hand over to the planner; tables."""
+    import json
+
+    from cdpr_ti.apps.drive_quality import evaluation_anchors
+    from cdpr_ti.apps.identify import drive_robots
+    from cdpr_ti.apps.identify import reconstruct as run_reconstruct
+    from cdpr_ti.apps.measurement import add_noise
+    from cdpr_ti.apps.train import PAPER_TARGETS
+    from cdpr_ti.atomic import atomic_write_bytes
+
+    if not 1 <= robots <= 10000:
+        fail([("--robots", f"must be in 1..10000, got {robots}")])
+    check_output_path("--json", json_path)
+    cfg = resolve(preset, config, set_)
+    agents = [(run.name, load_agent(run, cfg.evaluation.policy)) for run in runs or []]
+    anchors = evaluation_anchors(cfg, robots, cfg.evaluation.seed)
+    with _progress("reconstruct") as bar:
+        task = bar.add_task("reconstruct", total=None, info="driving")
+        sets = drive_robots(cfg, anchors, agents, PAPER_TARGETS)
+        noise = cfg.identification.noise
+        sets = [(m, add_noise(d, noise, seed=noise.seed + k)) for k, (m, d) in enumerate(sets)]
+        result = run_reconstruct(cfg, anchors, sets, on_progress=lambda what, j, n: bar.update(task, completed=j, total=n, info=what))
+    drivers = ", ".join(m["label"] for m, _ in sets)
+    _print_stats(result["identification"], f"Identification of {robots} robots from drives by {escape(drivers)} "
+                 f"(noise {noise.pose_mm:g} mm / {noise.angle_deg:g} deg / {noise.tension:g} N)")
+    plan = cfg.identification.planner
+    t = Table(title=f"Hand-over: planner to {len(result['goals'])} goals in Pos0 +- {plan.goal_extent} m, "
+              f"{plan.duration:g} s drives", title_justify="left")
+    for col in ("geometry", "valid", "tracking mm", "planned", "reached", "final error mm", "workspace m3"):
+        t.add_column(col, justify="right")
+    for name, m in result["hand_over"].items():
+        t.add_row(name, f"{m['valid_fraction']:.1%}", f"{m['tracking_mm']:.2f}", f"{m['planned']:.1%}", f"{m['reached']:.1%}",
+                  f"{m['final_error_mm']:.2f}", f"{m['workspace_m3']:.3f}")
+    out.print(t)
+    out.print(f"reached: the drive ends valid within {plan.reach_tolerance * 1e3:g} mm of the goal; workspace: reached "
+              "fraction x volume of the goal box.")
+    if json_path:
+        data = {"robots": robots, "drivers": drivers, "identification": result["identification"],
+                "hand_over": result["hand_over"], "goals": np.asarray(result["goals"]).tolist()}
+        atomic_write_bytes(json_path, json.dumps(data, indent=2).encode())
+        out.print(f"wrote {escape(str(json_path))}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(identify)
+    app.command()(reconstruct)

@@ -1,0 +1,215 @@
+"""`cdpr-ti identify`: least-squares identification against an independent forward model written here from the
+geometry (rope length = |A - p - R b|, Hooke's law, static force balance), the simulator's drives, and the CLI."""
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import linprog
+from typer.testing import CliRunner
+
+from cdpr_ti.apps.drive_quality import Drives
+from cdpr_ti.apps.identify import (
+    Segment,
+    elongation,
+    error_stats,
+    identify_robot,
+    mechanism_toml,
+)
+from cdpr_ti.apps.measurement import add_noise
+from cdpr_ti.config import load_config, make_config
+from cdpr_ti.config.identification import Noise
+
+# Undamped ropes (e = f / k exactly) and 0.5 s between samples (drives of a minute: accelerations below 1 mm/s^2)
+# so that the quasi-static forward model below needs no dynamics.
+CFG = load_config(preset="paper", overrides={"mechanism.rope_damping": 0.0, "environment.control_period": 0.5})
+MECH = CFG.mechanism
+QUIET = {"identification.noise.pose_mm": 0.0, "identification.noise.angle_deg": 0.0, "identification.noise.tension": 0.0}
+
+
+def rot_zyx(a, b, g):
+    """Z-Y-X Euler angles -> rotation matrix, written out independently of cdpr_ti.sim.geometry."""
+    rz = np.array([[np.cos(g), -np.sin(g), 0], [np.sin(g), np.cos(g), 0], [0, 0, 1]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    return rz @ ry @ rx
+
+
+def forward_drives(anchors, seed=0, points=120, move=1.0):
+    """Four slow drives from Pos0 (out along four directions, up and down, turning a little) of a robot with
+    ``anchors`` (n, 3), as Drives of one robot each: tensions from the quasi-static force balance (closest to 30 N),
+    rope commands d = rest + f / k - L with rest fixed by the start. ValueError where a pose cannot be held. ``move`` scales the motion (0: standing still)."""
+    rng = np.random.default_rng(seed)
+    b = np.asarray(MECH.attachments)
+    pose0 = np.asarray(MECH.initial_pose)
+    k, m, g = MECH.rope_stiffness, MECH.mass, np.asarray(MECH.gravity)
+    rest = None
+    out = []
+    s = np.linspace(0.0, 1.0, points)
+    for j, heading in enumerate(np.radians([0.0, 90.0, 200.0, 300.0]) + rng.uniform(-0.2, 0.2)):
+        ramp = 0.5 - 0.5 * np.cos(np.pi * s)  # slow start and stop: quasi-static
+        poses = np.repeat(pose0[None], points, 0)
+        poses[:, 0] += move * 0.25 * ramp * np.cos(heading)
+        poses[:, 1] += move * 0.25 * ramp * np.sin(heading)
+        poses[:, 2] += move * 0.1 * np.sin(np.pi * ramp) * (-1) ** j
+        poses[:, 3:] += move * np.radians([2.0, -2.0, 4.0])[None] * np.sin(2 * np.pi * ramp)[:, None] * (1 + 0.3 * j)
+        tensions = np.zeros((points, len(b)))
+        lengths = np.zeros((points, len(b)))
+        for t, p in enumerate(poses):
+            R = rot_zyx(*p[3:])
+            r = (R @ b.T).T
+            seg = anchors - (p[:3] + r)
+            lengths[t] = np.linalg.norm(seg, axis=1)
+            u = seg / lengths[t][:, None]
+            W = np.vstack([u.T, np.cross(r, u).T])  # (6, n)
+            need = -np.r_[m * g, 0, 0, 0]
+            # Exact balance f = f_p + N lam, lam maximizing the smallest tension (up to 30 N): a small LP.
+            f_p = np.linalg.pinv(W) @ need
+            null = np.linalg.svd(W)[2][6:].T  # (n, n - 6)
+            m_null = null.shape[1]
+            lp = linprog(np.r_[np.zeros(m_null), -1.0], A_ub=np.hstack([-null, np.ones((len(b), 1))]), b_ub=f_p,
+                         bounds=[(None, None)] * m_null + [(None, 30.0)])
+            f = f_p + null @ lp.x[:m_null]
+            if f.min() < 1.0:
+                raise ValueError("a planned pose cannot be held with taut ropes")
+            tensions[t] = f
+        if rest is None:
+            rest = lengths[0] - tensions[0] / k
+        ropes = rest + tensions / k - lengths
+        out.append(Drives(poses[None], tensions[None], ropes[None], np.ones((1, points), bool), anchors[None]))
+    return out
+
+
+def robot(seed):
+    rng = np.random.default_rng(seed)
+    return np.asarray(MECH.anchors) + rng.uniform(-0.1, 0.1, (MECH.num_cables, 3))
+
+
+def test_elongation_matches_the_rope_ode_solved_independently():
+    """c de/dt + k e = f + c dd/dt for tensions linear and winch speeds constant within each step, vs solve_ivp."""
+    cfg = load_config(preset="paper")  # damped ropes, 25 ms steps
+    Ts, k, c = cfg.environment.control_period, cfg.mechanism.rope_stiffness, cfg.mechanism.rope_damping
+    rng = np.random.default_rng(1)
+    f = 20 + np.cumsum(rng.normal(0, 2, (40, 1)), axis=0)
+    d = np.cumsum(rng.uniform(-0.002, 0.002, (40, 1)), axis=0)
+    t_knots = np.arange(40) * Ts
+    seg = Segment(np.zeros((40, 6)), f, d, np.zeros((40, 6)), np.ones(40, bool))
+
+    def rhs(t, e):
+        j = min(int(t / Ts), 38)
+        return [(np.interp(t, t_knots, f[:, 0]) + c * (d[j + 1, 0] - d[j, 0]) / Ts - k * e[0]) / c]
+
+    ref = solve_ivp(rhs, (0, t_knots[-1]), [f[0, 0] / k], t_eval=t_knots, rtol=1e-11, atol=1e-14, max_step=Ts / 20)
+    np.testing.assert_allclose(elongation(cfg, seg, k)[:, 0], ref.y[0], atol=1e-9)
+
+
+def test_recovers_anchors_exactly_from_noise_free_data():
+    anchors = robot(0)
+    cfg = make_config(CFG, overrides=QUIET)
+    result = identify_robot(cfg, forward_drives(anchors), anchors)
+    assert result.anchor_error.max() < 1e-5, result.anchor_error
+    assert result.kinematic_rms < 1e-6
+    assert not result.warnings
+
+
+def test_noise_degrades_gracefully_and_the_stds_scale_with_it():
+    anchors = robot(1)
+    clean = forward_drives(anchors)
+    runs = {}
+    for scale in (0.2, 1.0):
+        noise = Noise(pose_mm=scale, angle_deg=0.1 * scale, tension=0.5 * scale)
+        cfg = make_config(CFG, overrides={f"identification.noise.{k}": v for k, v in noise.model_dump().items()})
+        noisy = [add_noise(d, noise, seed=10 + j) for j, d in enumerate(clean)]
+        runs[scale] = identify_robot(cfg, noisy, anchors)
+    small, large = runs[0.2], runs[1.0]
+    for r in (small, large):
+        assert np.all(np.abs(r.anchors - anchors) < 5 * r.anchor_std)  # errors within the error model
+        assert 0.5 < r.residual_sigma < 2.0  # the noise model explains the residuals
+    ratio = large.anchor_std / small.anchor_std
+    assert np.all((ratio > 3.0) & (ratio < 8.0)), ratio  # ~5x the noise, ~5x the std
+    assert np.median(large.anchor_error) < 0.02
+
+
+def test_drives_that_never_move_leave_the_anchors_undetermined():
+    anchors = robot(2)
+    cfg = make_config(CFG, overrides={"identification.noise.pose_mm": 0.1})
+    result = identify_robot(cfg, forward_drives(anchors, move=0.0), anchors)
+    assert any("not determined" in w for w in result.warnings), result.warnings
+    assert np.isinf(result.anchor_std).any() or (result.anchor_std > cfg.identification.warn_std).any()
+
+
+def test_identified_mechanism_toml_loads_back(tmp_path):
+    anchors = robot(3)
+    cfg = make_config(CFG, overrides=QUIET)
+    result = identify_robot(cfg, forward_drives(anchors), anchors)
+    path = tmp_path / "robot.toml"
+    path.write_text(mechanism_toml(cfg, result, "test"))
+    loaded = load_config(path=path)
+    np.testing.assert_allclose(loaded.mechanism.anchors, result.anchors, atol=1e-12)
+    assert loaded.mechanism.attachments == MECH.attachments
+
+
+@pytest.mark.slow
+def test_reported_stds_cover_the_actual_errors_over_many_robots():
+    """Coverage: |error| < 2 std for close to 95% of the anchor coordinates of 30 robots with noisy data."""
+    noise = Noise(pose_mm=1.0, angle_deg=0.1, tension=0.5)
+    cfg = make_config(CFG, overrides={"identification.loss": "linear"})
+    results = []
+    for seed in range(100):
+        anchors = robot(100 + seed)
+        try:
+            clean = forward_drives(anchors, seed=seed, points=60)
+        except ValueError:  # a robot that cannot hold some pose of the drives
+            continue
+        drives = [add_noise(d, noise, seed=1000 * seed + j) for j, d in enumerate(clean)]
+        results.append(identify_robot(cfg, drives, anchors))
+        if len(results) == 30:
+            break
+    assert len(results) == 30
+    stats = error_stats(results)
+    assert 0.88 < stats["coverage_2std"] < 0.99, stats
+
+
+@pytest.mark.slow
+def test_recovers_simulated_robots_from_the_simulators_drives():
+    """The simulator (Taichi dynamics, damped ropes, compensator) is independent of the identifier: planner drives
+    toward the four paper targets (planned with the true anchors, so they go far) identify the anchors to about a
+    millimetre without noise."""
+    from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors
+    from cdpr_ti.apps.planner import PlannedController, plan_to_goals
+    from cdpr_ti.apps.train import PAPER_TARGETS
+
+    cfg = load_config(preset="paper", overrides=QUIET)
+    dcfg = drive_config(cfg, True)
+    anchors = evaluation_anchors(cfg, 2, 5)
+    drives = []
+    for target in PAPER_TARGETS:
+        plan = plan_to_goals(dcfg, anchors, np.repeat(np.asarray(target)[None], 2, 0))
+        drives.append(drive(dcfg, PlannedController(dcfg, plan.commands), anchors))
+    results = []
+    for r in range(2):
+        own = [Drives(d.poses[r:r + 1], d.tensions[r:r + 1], d.rope_commands[r:r + 1], d.valid[r:r + 1], d.anchors[r:r + 1])
+               for d in drives]
+        results.append(identify_robot(cfg, own, anchors[r]))
+    stats = error_stats(results)
+    assert stats["median_mm"] < 1.0 and stats["worst_mm"] < 5.0, stats
+
+
+def test_cli_identify_writes_a_loadable_robot_and_rejects_a_bad_robot_index(tmp_path):
+    from cdpr_ti.apps.evaluate import DriveSet, Evaluation, save_trajectories
+    from cli.main import app
+
+    anchors = robot(4)
+    drives = forward_drives(anchors)
+    sets = [DriveSet(group="test", label=f"d{j}", kind="true", target=np.zeros(3), compensator=False, frame_yaw_deg=0.0,
+                     speed=None, drives=d) for j, d in enumerate(drives)]
+    path = tmp_path / "drives.npz"
+    save_trajectories(Evaluation(CFG, sets, {}, 0.0), path)
+    runner = CliRunner()
+    result = runner.invoke(app, ["identify", str(path), "-o", str(tmp_path / "robot.toml"),
+                                 "--set", "identification.noise.pose_mm=0.01"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.stdout
+    assert "error mm" in result.stdout
+    loaded = load_config(path=tmp_path / "robot.toml")
+    assert np.abs(np.asarray(loaded.mechanism.anchors) - anchors).max() < 1e-3  # float32 storage of the drives
+    bad = runner.invoke(app, ["identify", str(path), "--robot", "3"])
+    assert bad.exit_code == 2 and "--robot" in bad.stdout + bad.stderr
