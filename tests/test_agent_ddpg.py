@@ -38,9 +38,15 @@ def test_replay_buffer_wraps_around_and_samples_stored_rows():
     assert set(rew.tolist()) <= {1.0, 2.0, 3.0, 4.0, 5.0}
     torch.testing.assert_close(obs[:, 0], rew)
     torch.testing.assert_close(nxt[:, 0], rew + 100)
+    # The rows still held are transitions 1 .. 5 of the six, in order of arrival (the ring's slots 1 .. 4, then 0).
+    rows = buf.rows(1, 6)
+    assert rows[:, 0].tolist() == [1.0, 2.0, 3.0, 4.0, 5.0]
+    torch.testing.assert_close(rows, buf.data[[1, 2, 3, 4, 0]])
+    with pytest.raises(ValueError, match="not held"):
+        buf.rows(0, 6)  # transition 0 was overwritten
     restored = ReplayBuffer(5, 2, 1, torch.device("cpu"))
-    restored.load_state_dict(buf.state_dict())
-    torch.testing.assert_close(restored.obs, buf.obs)
+    restored.restore(rows, 6)
+    torch.testing.assert_close(restored.data, buf.data)
     assert (restored.pos, restored.size) == (1, 5)
 
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from conftest import PAPER, fixed_policy
-from cdpr_ti.agent.policy import observation_layout
+from cdpr_ti.envs.observation import observation_layout
 from cdpr_ti.config import load_config
 from cdpr_ti.envs.task import DriveTask
 

@@ -13,7 +13,7 @@ runner = CliRunner()
 
 
 def invoke(*args):
-    return runner.invoke(app, list(args))
+    return runner.invoke(app, list(args), env={"COLUMNS": "400"})  # wide: no message wraps inside a file name
 
 
 def all_output(result) -> str:
@@ -376,3 +376,87 @@ def test_export_reports_bad_input_clearly(fixed_run, tmp_path, args, message):
     text = assert_clean_error(invoke("export", *[a.format(**names) for a in args]))
     assert message in text
     assert not list(fixed_run.glob("*.onnx.tmp"))
+
+
+# -- files that do not load, devices that are not there ---------------------------------------------------------
+
+
+NOT_UTF8 = "[simulation]\nsubsteps = 2 # caf\u00e9\n".encode("latin-1")
+GARBAGE = {"empty": b"", "garbage": b"\x89PNG\r\n\x1a\n not a torch file at all" * 4}
+
+
+def test_a_config_file_that_is_not_utf8_is_named(tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(NOT_UTF8)
+    for command in (["config", "show", "-c", str(path)], ["train", "-c", str(path)], ["evaluate", "-c", str(path)]):
+        text = assert_clean_error(invoke(*command))
+        assert f"{path}" in text and "not UTF-8" in text
+
+
+def test_a_run_config_that_is_not_utf8_is_named(fixed_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(fixed_run, run)
+    (run / "config.toml").write_bytes(NOT_UTF8)
+    for command in (["evaluate", str(run), "--no-rrd"], ["export", str(run)], ["train", "--resume", str(run)]):
+        text = assert_clean_error(invoke(*command))
+        assert f"{run / 'config.toml'}" in text and "not UTF-8" in text
+
+
+@pytest.mark.parametrize("kind", list(GARBAGE))
+@pytest.mark.parametrize("name", ["best_policy.pt", "policy.pt"])
+def test_an_unreadable_policy_file_is_named_by_evaluate_and_export(fixed_run, tmp_path, kind, name):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(fixed_run, run)
+    (run / name).write_bytes(GARBAGE[kind])
+    which = "best" if name == "best_policy.pt" else "last"
+    for command in (["evaluate", str(run), "--which", which, "--no-rrd", "--no-baselines"],
+                    ["export", str(run), "--policy", which]):
+        text = assert_clean_error(invoke(*command))
+        assert f"{run / name}" in text and ("empty" in text or "not a readable policy" in text)
+
+
+@pytest.mark.parametrize("kind", list(GARBAGE))
+def test_an_unreadable_checkpoint_is_named_on_resume(fixed_run, tmp_path, kind):
+    import shutil
+
+    from cdpr_ti.run_dir import write_manifest
+
+    run = tmp_path / "run"
+    shutil.copytree(fixed_run, run)
+    write_manifest(run, 98)
+    (run / "checkpoint.pt").write_bytes(GARBAGE[kind])
+    text = assert_clean_error(invoke("train", "--resume", str(run)))
+    assert f"{run / 'checkpoint.pt'}" in text
+
+
+@pytest.mark.parametrize("field", ["simulation.arch", "training.device"])
+def test_cuda_without_a_gpu_is_refused_by_name(field, tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    text = assert_clean_error(invoke("train", "--set", f"{field}=cuda", "-o", str(tmp_path / "r")))
+    assert field in text and "cuda" in text.lower()
+    assert not (tmp_path / "r").exists()  # refused before anything was written
+    if field == "simulation.arch":
+        text = assert_clean_error(invoke("evaluate", "--set", f"{field}=cuda", "--no-rrd"))
+        assert field in text
+
+
+def test_a_target_at_pos0_is_refused(tmp_path):
+    pos0 = load_config().mechanism.initial_pose[:3]
+    text = assert_clean_error(invoke("train", "--target", ",".join(map(str, pos0)), "-o", str(tmp_path / "r")))
+    assert "environment.target" in text and "Pos0" in text
+
+
+@pytest.mark.parametrize("extra, named", [
+    (["--preset", "alt8"], "--preset"), (["--target", "0.4,0,0.75"], "--target"), (["--targets", "paper"], "--targets"),
+    (["-o", "elsewhere"], "--run-dir"), (["--set", "agent.actor_lr=1e-3"], "--set agent.actor_lr=1e-3"),
+])
+def test_resume_refuses_every_option_but_extending_total_steps(fixed_run, extra, named):
+    text = assert_clean_error(invoke("train", "--resume", str(fixed_run), *extra))
+    assert named in text and "--resume" in text

@@ -25,7 +25,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from cdpr_ti.apps.evaluate import DriveSet, Evaluation
-from cdpr_ti.atomic import temporary_beside
+from cdpr_ti.atomic import atomic_path
 from cdpr_ti.sim.geometry import euler_to_matrix
 
 SLACK, IN_RANGE, OVER = (66, 133, 244, 255), (52, 168, 83, 255), (234, 67, 53, 255)
@@ -150,19 +150,17 @@ def _log_set(rec: rr.RecordingStream, evaluation: Evaluation, s: DriveSet, color
 def write_recording(evaluation: Evaluation, path: str | Path) -> Path:
     """Write the recording atomically (a temporary file renamed into place once complete) and return its path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_beside(path)
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"evaluate-{path.stem}")
-    rec.set_log_time_enabled(False)  # only the step and time timelines
-    rec.set_log_tick_enabled(False)
-    rec.save(tmp, default_blueprint=blueprint(evaluation))
-    _log_static_scene(rec, evaluation)
-    members: dict[str, int] = {}
-    detailed = evaluation.config.evaluation.recorded_robots
-    for s in evaluation.sets:
-        k = members.setdefault(s.label, len(members))
-        _log_set(rec, evaluation, s, PALETTE[k % len(PALETTE)], detailed)
-    rec.flush()
-    rec.disconnect()
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=f"evaluate-{path.stem}")
+        rec.set_log_time_enabled(False)  # only the step and time timelines
+        rec.set_log_tick_enabled(False)
+        rec.save(tmp, default_blueprint=blueprint(evaluation))
+        _log_static_scene(rec, evaluation)
+        members: dict[str, int] = {}
+        detailed = evaluation.config.evaluation.recorded_robots
+        for s in evaluation.sets:
+            k = members.setdefault(s.label, len(members))
+            _log_set(rec, evaluation, s, PALETTE[k % len(PALETTE)], detailed)
+        rec.flush()
+        rec.disconnect()
     return path

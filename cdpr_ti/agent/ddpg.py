@@ -92,16 +92,32 @@ class Policy(nn.Module):
 
 
 class ReplayBuffer:
-    """Ring buffer of transitions preallocated as tensors on ``device``; capacity in transitions."""
+    """Ring buffer of transitions preallocated on ``device``; capacity in transitions.
+
+    One float32 row per transition, ``obs | action | reward | next_obs | terminated`` (``row_floats`` values;
+    ``obs``, ``action`` ... are column views of it). Transition ``g`` of the run (``added`` so far) sits in
+    slot ``g % capacity``; the rows of transitions ``g0 .. g1 - 1`` still held are ``rows(g0, g1)``, which is what
+    a checkpoint stores (each transition once) and ``restore`` puts back.
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device):
         self.capacity, self.device = capacity, device
-        self.obs = torch.zeros((capacity, obs_dim), dtype=torch.float32, device=device)
-        self.next_obs = torch.zeros((capacity, obs_dim), dtype=torch.float32, device=device)
-        self.action = torch.zeros((capacity, act_dim), dtype=torch.float32, device=device)
-        self.reward = torch.zeros(capacity, dtype=torch.float32, device=device)
-        self.terminated = torch.zeros(capacity, dtype=torch.float32, device=device)
-        self.pos, self.size = 0, 0
+        self.row_floats = 2 * obs_dim + act_dim + 2
+        self.data = torch.zeros((capacity, self.row_floats), dtype=torch.float32, device=device)
+        a, r = obs_dim, obs_dim + act_dim
+        self.obs, self.action, self.reward = self.data[:, :a], self.data[:, a:r], self.data[:, r]
+        self.next_obs, self.terminated = self.data[:, r + 1:r + 1 + obs_dim], self.data[:, -1]
+        self.added = 0
+
+    @property
+    def pos(self) -> int:
+        """The slot the next transition goes to."""
+        return self.added % self.capacity
+
+    @property
+    def size(self) -> int:
+        """Transitions held."""
+        return min(self.added, self.capacity)
 
     def add(self, obs, action, reward, next_obs, terminated) -> None:
         """Append a batch of B transitions (B <= capacity), wrapping around."""
@@ -112,25 +128,25 @@ class ReplayBuffer:
         self.reward[idx] = reward.to(self.device, torch.float32)
         self.next_obs[idx] = next_obs.to(self.device, torch.float32)
         self.terminated[idx] = terminated.to(self.device, torch.float32)
-        self.pos = (self.pos + b) % self.capacity
-        self.size = min(self.size + b, self.capacity)
+        self.added += b
 
     def sample(self, batch_size: int, generator: torch.Generator) -> tuple[torch.Tensor, ...]:
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device="cpu").to(self.device)
         return self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.terminated[idx]
 
-    def state_dict(self) -> dict:
-        n = self.size
-        return {
-            "pos": self.pos, "size": n, "obs": self.obs[:n].cpu(), "next_obs": self.next_obs[:n].cpu(),
-            "action": self.action[:n].cpu(), "reward": self.reward[:n].cpu(), "terminated": self.terminated[:n].cpu(),
-        }
+    def _slots(self, first: int, stop: int) -> torch.Tensor:
+        if not self.added - self.size <= first <= stop <= self.added:
+            raise ValueError(f"transitions {first}..{stop - 1} are not held (held: {self.added - self.size}..{self.added - 1})")
+        return torch.arange(first, stop, device=self.device) % self.capacity
 
-    def load_state_dict(self, state: dict) -> None:
-        n = state["size"]
-        for key in ("obs", "next_obs", "action", "reward", "terminated"):
-            getattr(self, key)[:n] = state[key].to(self.device)
-        self.pos, self.size = state["pos"], n
+    def rows(self, first: int, stop: int) -> torch.Tensor:
+        """Transitions ``first .. stop - 1`` of the run as CPU rows (stop - first, row_floats)."""
+        return self.data[self._slots(first, stop)].cpu()
+
+    def restore(self, rows: torch.Tensor, added: int) -> None:
+        """Refill from the last ``len(rows)`` transitions of a run that had added ``added`` (<= capacity rows)."""
+        self.added = added
+        self.data[self._slots(added - rows.shape[0], added)] = rows.to(self.device, torch.float32)
 
 
 class ExplorationNoise:

@@ -10,21 +10,19 @@ import numpy as np
 import torch
 
 from cdpr_ti.agent.ddpg import Actor, Policy, RunningNorm
-from cdpr_ti.atomic import atomic_write_bytes, temporary_beside
-from cdpr_ti.config import Config, load_config, to_toml
-from cdpr_ti.sim.geometry import active_axes
+from cdpr_ti.atomic import atomic_torch_save, atomic_write, atomic_write_bytes
+from cdpr_ti.config import Config, to_toml
+from cdpr_ti.envs.observation import observation_layout
+from cdpr_ti.run_dir import (BEST_POLICY_FILE, CONFIG_FILE, POLICY_FILE, RunFileError, load_policy_blob,  # noqa: F401
+                             policy_blob, policy_file, read_config)
 
-POLICY_FILE = "policy.pt"
-BEST_POLICY_FILE = "best_policy.pt"
-CONFIG_FILE = "config.toml"
 ONNX_INPUT, ONNX_OUTPUT = "observations", "actions"
-AXIS_NAMES = ("x", "y", "z", "alpha", "beta", "gamma")
 
 
 class Agent:
     """Observations (B, obs_dim) or (obs_dim,) float -> normalized rope commands in [-1, 1], same shape family.
 
-    The observation layout is the environment's (``cdpr_ti.envs``) for ``self.config``.
+    The observation layout is :mod:`cdpr_ti.envs.observation`'s for ``self.config``.
     """
 
     def __init__(self, policy: Policy, config: Config):
@@ -41,24 +39,26 @@ class Agent:
 
     @classmethod
     def load(cls, run_dir: str | Path, which: str = "last") -> "Agent":
-        """The latest policy of a run (``which="last"``) or the best-scoring one (``"best"``)."""
+        """The latest policy of a run (``which="last"``) or the best-scoring one (``"best"``).
+
+        Raises FileNotFoundError (no such file), ``RunFileError`` (a file that does not load; names it) or
+        ``ConfigError`` (config.toml's fields)."""
         run_dir = Path(run_dir)
-        path = run_dir / (BEST_POLICY_FILE if which == "best" else POLICY_FILE)
+        path = run_dir / policy_file(which)
         if not path.is_file():
             raise FileNotFoundError(f"no trained policy at {path} (is {run_dir} a cdpr-ti run directory?)")
-        cfg = load_config(path=run_dir / CONFIG_FILE)
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        norm = RunningNorm(blob["obs_dim"])
-        actor = Actor(blob["obs_dim"], blob["act_dim"], blob["hidden"])
-        policy = Policy(norm, actor)
-        policy.load_state_dict(blob["state"])
+        cfg = read_config(run_dir)
+        blob = load_policy_blob(path)
+        try:
+            policy = Policy(RunningNorm(blob["obs_dim"]), Actor(blob["obs_dim"], blob["act_dim"], blob["hidden"]))
+            policy.load_state_dict(blob["state"])
+        except (RuntimeError, TypeError, ValueError, KeyError) as e:
+            raise RunFileError(path, f"the weights do not fit their recorded sizes ({str(e).splitlines()[0]})") from None
         return cls(policy, cfg)
 
     @staticmethod
     def save_policy(policy: Policy, obs_dim: int, act_dim: int, hidden: list[int], path: Path) -> None:
-        blob = {"obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(hidden),
-                "state": {k: v.detach().cpu() for k, v in policy.state_dict().items()}}
-        atomic_torch_save(blob, path)
+        atomic_torch_save(policy_blob(policy, obs_dim, act_dim, hidden), path)
 
     @torch.no_grad()
     def act(self, observations) -> np.ndarray:
@@ -69,17 +69,8 @@ class Agent:
 
     def export_torchscript(self, path: str | Path) -> Path:
         """A TorchScript file loadable from C++/C# (libtorch) with no Python: forward(obs (B, obs_dim)) -> (B, act_dim)."""
-        path = Path(path)
         scripted = torch.jit.script(self.policy)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temporary_beside(path)
-        try:
-            scripted.save(str(tmp))
-            tmp.replace(path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        return path
+        return atomic_write(path, lambda f: torch.jit.save(scripted, f))
 
     def export_onnx(self, path: str | Path) -> Path:
         """An ONNX file for ONNX Runtime (C#: Microsoft.ML.OnnxRuntime) or any ONNX runtime, no Python needed.
@@ -122,22 +113,6 @@ class Agent:
         return atomic_write_bytes(path, model.SerializeToString())
 
 
-def observation_layout(cfg: Config) -> tuple[int, str]:
-    """(size, description) of the observation vector that ``cdpr_ti.envs.task.DriveTask`` builds for ``cfg``."""
-    mech, obs = cfg.mechanism, cfg.environment.observation
-    axes = [AXIS_NAMES[i] for i in active_axes(mech.dof)]
-    n = mech.num_cables
-    parts = [f"pose offset from Pos0 / Pos_b on {','.join(axes)} ({len(axes)})",
-             f"rope tensions mapped [{mech.tension_min:g}, {mech.tension_max:g}] N -> [-1, 1] ({n})"]
-    if obs.include_rope_commands:
-        parts.append(f"cumulative rope commands / Pos_b[0] ({n})")
-    if obs.include_actions:
-        parts.append(f"previous action ({n})")
-    frame = len(axes) + n * (1 + obs.include_rope_commands + obs.include_actions)
-    frames = 1 + obs.history
-    return frame * frames, f"{frames} frames of {frame}, newest first; a frame: " + "; ".join(parts)
-
-
 def onnx_metadata(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, str]:
     """The metadata_props of an exported ONNX driver (read in C# from InferenceSession.ModelMetadata.CustomMetadataMap)."""
     size, layout = observation_layout(cfg)
@@ -148,11 +123,3 @@ def onnx_metadata(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, str]:
     if size == obs_dim:  # a policy that does not fit its config.toml gets no layout rather than a wrong one
         meta["cdpr_ti.observation"] = layout
     return meta
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """torch.save to a temporary file in the same folder, then rename over ``path`` (never a half-written file)."""
-    path = Path(path)
-    tmp = temporary_beside(path)
-    torch.save(obj, tmp)
-    tmp.replace(path)

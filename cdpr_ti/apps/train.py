@@ -1,16 +1,15 @@
 """``cdpr-ti train``: DDPG against the native vector environment, with checkpoints, resume and metrics.
 
-Run directory: config.toml (resolved), policy.pt (latest actor + normalizer, for ``Agent.load``),
-best_policy.pt (the best-scoring policy of all evaluations: the latest actor, the averaged target actor or a
-slower average of the actor kept for evaluation only),
-critic.pt, checkpoint.pt (everything needed to resume), metrics.jsonl (one row per evaluation), summary.json
-(final and best drive quality). Every file is written atomically.
+The run directory and how it survives a kill at any point: :mod:`cdpr_ti.run_dir`. ``best_policy.pt`` is the
+best-scoring policy of all evaluations (the latest actor, the averaged target actor or a slower average of the
+actor kept for evaluation only); it is recorded in each checkpoint and written right after it.
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,11 +18,11 @@ from typing import Callable
 import numpy as np
 import torch
 
+from cdpr_ti import run_dir as rd
 from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, Policy, ReplayBuffer, soft_update
-from cdpr_ti.agent.policy import BEST_POLICY_FILE, CONFIG_FILE, POLICY_FILE, Agent, atomic_torch_save
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
-from cdpr_ti.atomic import atomic_write_text
-from cdpr_ti.config import Config, load_config, make_config, to_toml
+from cdpr_ti.atomic import atomic_torch_save, atomic_write_text
+from cdpr_ti.config import Config, ConfigError, make_config
 from cdpr_ti.envs.vector import CDPRVectorEnv
 
 PAPER_TARGETS = [(0.8, 0.0, 0.75), (0.0, 0.8, 0.75), (0.4, -0.4, 0.75), (-0.4, -0.4, 0.75)]
@@ -71,22 +70,75 @@ def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
     return quality(drive(dcfg, policy_controller(act), evaluation_anchors(dcfg, robots, seed)), dcfg.environment.target)
 
 
+class TrainingDiverged(RuntimeError):
+    """A loss or a network weight became non-finite: training stopped, the last good checkpoint is kept."""
+
+
+def training_device(cfg: Config) -> torch.device:
+    """The torch device of the networks: ``training.device``; 'auto' follows ``simulation.arch`` (CUDA when the
+    arch resolves to CUDA). Raises ConfigError naming the field when CUDA is asked for and torch sees none."""
+    from cdpr_ti.sim.backend import resolve_arch
+
+    try:
+        arch = resolve_arch(cfg.simulation.arch)
+    except RuntimeError as e:
+        raise ConfigError([("simulation.arch", str(e))]) from None
+    device = arch if cfg.training.device == "auto" else cfg.training.device
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError([("training.device", "'cuda' but torch sees no CUDA device (torch.cuda.is_available() is "
+                            "false); use 'cpu' or 'auto'")])
+    return torch.device(device)
+
+
+def resumed_config(stored: Config, asked: Config | None) -> Config:
+    """The configuration of a resumed run: the stored one, with ``training.total_steps`` taken from ``asked``
+    (extending a run is the one change a resume accepts); any other difference is a ConfigError naming it."""
+    if asked is None:
+        return stored
+    before, after = flatten(stored.model_dump()), flatten(asked.model_dump())
+    changed = [key for key in sorted(before.keys() | after.keys())
+               if before.get(key) != after.get(key) and key != "training.total_steps"]
+    if changed:
+        raise ConfigError([(key, f"cannot change when resuming (the run has {before.get(key)!r}); only "
+                            "training.total_steps can (to extend the run)") for key in changed])
+    return asked
+
+
+def flatten(tree: dict, prefix: str = "") -> dict:
+    """{"a": {"b": 1}} -> {"a.b": 1}."""
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def non_finite(named: dict[str, torch.nn.Module | None]) -> list[str]:
+    """The names of the networks with a non-finite weight or buffer."""
+    return [name for name, net in named.items() if net is not None
+            and not all(torch.isfinite(t).all() for t in net.state_dict().values() if t.is_floating_point())]
+
+
 def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: Callable[[Progress], None] | None = None) -> dict:
     """Train one agent toward ``cfg.environment.target``; returns the final drive-quality summary.
 
-    With ``resume``, the configuration is read from ``run_dir`` (``cfg`` may be None).
+    With ``resume``, the run in ``run_dir`` goes on from its checkpoint with its own config.toml (``cfg`` may be
+    None, or that configuration with a new ``training.total_steps``); a run killed before its first checkpoint
+    starts over. Raises FileNotFoundError / FileExistsError (no run to resume / a run in the way), ConfigError,
+    ``run_dir.RunFileError`` (a file of the run that does not load) and :class:`TrainingDiverged`.
     """
     run_dir = Path(run_dir)
     if resume:
-        if not (run_dir / "checkpoint.pt").is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint.pt in {run_dir}")
-        cfg = load_config(path=run_dir / CONFIG_FILE)
-    elif (run_dir / "checkpoint.pt").exists() or (run_dir / "metrics.jsonl").exists():
-        raise FileExistsError(f"{run_dir} already holds a run: continue it with --resume {run_dir} or choose another --run-dir")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(run_dir / CONFIG_FILE, to_toml(cfg))
+        cfg = resumed_config(rd.read_config(run_dir), cfg)
+        resume = rd.has_checkpoint(run_dir)  # without a checkpoint the run starts over
+    elif rd.holds_run(run_dir):
+        raise FileExistsError(f"{run_dir} already holds a run: continue it with --resume {run_dir} (a run without a "
+                              "checkpoint starts over) or choose another --run-dir")
+    device = training_device(cfg)
     tr, ag = cfg.training, cfg.agent
-    device = torch.device("cuda" if tr.device == "cuda" or (tr.device == "auto" and cfg.simulation.arch == "cuda") else "cpu")
+    ckpt = rd.load_checkpoint(run_dir) if resume else None  # on the CPU: the generator state must stay there
     torch.manual_seed(tr.seed)
     gen = torch.Generator().manual_seed(tr.seed)
     tcfg = training_config(cfg)
@@ -95,50 +147,95 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                         anchors=nominal if tr.anchors == "fixed" else None)
     obs_dim, act_dim = env.single_observation_space.shape[0], env.single_action_space.shape[0]
     agent = DDPG(obs_dim, act_dim, ag, device, generator=gen)
-    buffer = ReplayBuffer(min(ag.buffer_size, tr.total_steps), obs_dim, act_dim, device)
+    # The capacity is the run's from its start: extending training.total_steps on resume leaves it as it was.
+    buffer = ReplayBuffer(ckpt["replay_capacity"] if ckpt else min(ag.buffer_size, tr.total_steps), obs_dim, act_dim, device)
+    store = rd.ReplayStore(run_dir, buffer.row_floats)
     # A slow Polyak average of the actor, scored at every evaluation beside the latest and target actors; it never
     # enters the updates (the TD target uses the target actor), so it changes nothing in the training itself.
     slow_actor = copy.deepcopy(agent.actor) if tr.slow_average_tau > 0 else None
     noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
     steps, episodes, update_credit = 0, 0, 0.0
     returns: list[float] = []
-    best = None  # {"steps", "actor", quality...} of best_policy.pt
+    best, best_policy = None, None  # {"steps", "actor", quality...} and the policy file's content of best_policy.pt
+    latest_quality = None
     wall_before = 0.0  # s of training before this process (from the checkpoint when resuming)
-    if resume:
-        ckpt = torch.load(run_dir / "checkpoint.pt", map_location=device, weights_only=False)
-        agent.load_state_dict(ckpt["agent"])
-        if slow_actor is not None:  # checkpoints written before the slow average start it from the target actor
-            slow_actor.load_state_dict(ckpt.get("slow_actor") or agent.actor_target.state_dict())
-        buffer.load_state_dict(ckpt["buffer"])
-        steps, episodes, noise.std, best = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt.get("best")
-        wall_before = ckpt.get("wall_s", 0.0)  # checkpoints written before it was saved count from the restart
+    metrics_path = run_dir / rd.METRICS_FILE
+    if ckpt is not None:
+        if rd.read_manifest(run_dir).get("row_floats") != buffer.row_floats:
+            raise rd.RunFileError(run_dir / rd.MANIFEST_FILE, "its replay rows do not fit this configuration's observation")
+        try:
+            agent.load_state_dict(ckpt["agent"])
+            if slow_actor is not None:
+                slow_actor.load_state_dict(ckpt["slow_actor"])
+        except (RuntimeError, KeyError, TypeError, ValueError) as e:
+            raise rd.RunFileError(run_dir / rd.CHECKPOINT_FILE, f"does not fit the run's config.toml ({str(e).splitlines()[0]})") from None
+        rows = ckpt["replay_rows"]
+        buffer.restore(torch.from_numpy(store.read(rows - min(rows, buffer.capacity), rows)), rows)
+        store.truncate(rows)
+        steps, episodes, noise.std, wall_before = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt["wall_s"]
+        noise.state.copy_(ckpt["noise_state"])
+        best, best_policy, latest_quality = ckpt["best"], ckpt["best_policy"], ckpt["latest_quality"]
         gen.set_state(ckpt["generator"])
-        # Rows logged after the checkpoint belong to work that is redone now.
-        log = run_dir / "metrics.jsonl"
-        if log.is_file():
-            kept = [line for line in log.read_text().splitlines() if line and json.loads(line)["steps"] <= steps]
-            atomic_write_text(log, "".join(line + "\n" for line in kept))
+        rd.keep_metrics_until(metrics_path, steps)  # rows logged after the checkpoint belong to work redone now
+        (run_dir / rd.SUMMARY_FILE).unlink(missing_ok=True)  # written again when the run ends
+    rd.write_config(run_dir, cfg)
+    if ckpt is None:  # config first: a folder with a manifest always has its config (and --resume works on it)
+        rd.clear_outputs(run_dir)
+        rd.write_manifest(run_dir, buffer.row_floats)
+    stored_rows = buffer.added  # replay rows in the run directory
+    written_best = None  # the best_policy content last written to best_policy.pt
+
+    def write_policy_files():
+        """policy.pt, critic.pt and best_policy.pt from the state of the last checkpoint."""
+        nonlocal written_best
+        atomic_torch_save(rd.policy_blob(agent.policy(), obs_dim, act_dim, ag.hidden), run_dir / rd.POLICY_FILE)
+        atomic_torch_save(agent.critic.state_dict(), run_dir / rd.CRITIC_FILE)
+        if best_policy is None:
+            (run_dir / rd.BEST_POLICY_FILE).unlink(missing_ok=True)
+        elif best_policy is not written_best:
+            atomic_torch_save(best_policy, run_dir / rd.BEST_POLICY_FILE)
+        written_best = best_policy
+
+    if ckpt is not None:
+        write_policy_files()
     obs_np, _ = env.reset(seed=tr.seed + steps)
     obs = torch.as_tensor(obs_np)
     episode_return = np.zeros(tr.num_envs)
     next_eval = (steps // tr.eval_every + 1) * tr.eval_every
     next_ckpt = (steps // tr.checkpoint_every + 1) * tr.checkpoint_every
-    latest_quality = None
-    metrics = (run_dir / "metrics.jsonl").open("a")
     start, start_steps = time.perf_counter(), steps
+    saved_steps = steps if ckpt is not None else None
 
     def wall_s() -> float:
         """Training wall time of the whole run so far, s (the time lost to an interruption not counted)."""
         return wall_before + time.perf_counter() - start
 
+    def stop_if_diverged(what: str) -> None:
+        bad = non_finite({"actor": agent.actor, "critic": agent.critic, "critic2": agent.critic2,
+                          "actor_target": agent.actor_target, "normalizer": agent.norm, "slow_actor": slow_actor})
+        if bad:
+            diverged(f"non-finite weights in {', '.join(bad)} before {what}")
+
+    def diverged(reason: str):
+        kept = (f"the last good checkpoint ({saved_steps:,} transitions) and its policy files are kept"
+                if saved_steps is not None else "no checkpoint was written yet")
+        raise TrainingDiverged(f"{reason} at {steps:,} transitions: training stopped; {kept}. Lower agent.actor_lr "
+                               "/ agent.critic_lr or set agent.grad_clip and train again")
+
     def save_checkpoint():
-        Agent.save_policy(agent.policy(), obs_dim, act_dim, ag.hidden, run_dir / POLICY_FILE)
-        atomic_torch_save(agent.critic.state_dict(), run_dir / "critic.pt")
-        atomic_torch_save({"agent": agent.state_dict(), "buffer": buffer.state_dict(), "steps": steps,
-                           "episodes": episodes, "noise_std": noise.std, "generator": gen.get_state(), "best": best,
-                           "wall_s": wall_s(),
-                           "slow_actor": slow_actor.state_dict() if slow_actor is not None else None},
-                          run_dir / "checkpoint.pt")
+        nonlocal stored_rows, saved_steps
+        stop_if_diverged("a checkpoint")
+        first = max(stored_rows, buffer.added - buffer.size)
+        store.append(first, buffer.rows(first, buffer.added).numpy())
+        rd.save_checkpoint(run_dir, {
+            "format": rd.FORMAT_VERSION, "agent": agent.state_dict(), "replay_rows": buffer.added,
+            "replay_capacity": buffer.capacity, "steps": steps, "episodes": episodes, "noise_std": noise.std,
+            "noise_state": noise.state.clone(), "generator": gen.get_state(), "best": best, "best_policy": best_policy,
+            "latest_quality": latest_quality, "wall_s": wall_s(),
+            "slow_actor": slow_actor.state_dict() if slow_actor is not None else None})
+        stored_rows, saved_steps = buffer.added, steps
+        write_policy_files()
+        store.forget_before(buffer.added - buffer.capacity)
 
     while steps < tr.total_steps:
         if buffer.size < ag.learning_starts:
@@ -163,10 +260,14 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             update_credit += ag.updates_per_step
             while update_credit >= 1.0:
                 losses = agent.update(*buffer.sample(ag.batch_size, gen))
+                bad = {name: value for name, value in losses.items() if not math.isfinite(value)}
+                if bad:
+                    diverged("non-finite loss (" + ", ".join(f"{name} = {value}" for name, value in bad.items()) + ")")
                 if slow_actor is not None and "actor_loss" in losses:
                     soft_update(slow_actor, agent.actor, tr.slow_average_tau)
                 update_credit -= 1.0
         if steps >= next_eval or steps >= tr.total_steps:
+            stop_if_diverged("an evaluation")
             # Candidates: the latest actor, the target actor (a Polyak average of recent actors: steadier) and the
             # slow average (steadier still: it averages over ~1 / slow_average_tau actor updates).
             candidates = {"latest": agent.policy(), "averaged": agent.target_policy()}
@@ -182,9 +283,8 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             for name, q in scored.items():
                 if best is None or score(q, tr.best_valid_floor) > score(best, tr.best_valid_floor):
                     best = {"steps": steps, "actor": name, **q}
-                    Agent.save_policy(candidates[name], obs_dim, act_dim, ag.hidden, run_dir / BEST_POLICY_FILE)
-            metrics.write(json.dumps(row) + "\n")
-            metrics.flush()
+                    best_policy = rd.policy_blob(candidates[name], obs_dim, act_dim, ag.hidden)  # written at the checkpoint
+            rd.append_metrics(metrics_path, row)
             next_eval += tr.eval_every
         if steps >= next_ckpt or steps >= tr.total_steps:
             save_checkpoint()
@@ -193,8 +293,6 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             rate = (steps - start_steps) / max(time.perf_counter() - start, 1e-9)
             on_progress(Progress(steps, tr.total_steps, episodes, rate,
                                  float(np.mean(returns[-100:])) if returns else float("nan"), latest_quality))
-    metrics.close()
-    summary = {"steps": steps, "episodes": episodes, "wall_s": wall_s(), **(latest_quality or {}),
-               "best": best}
-    atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+    summary = {"steps": steps, "episodes": episodes, "wall_s": wall_s(), **(latest_quality or {}), "best": best}
+    atomic_write_text(run_dir / rd.SUMMARY_FILE, json.dumps(summary, indent=2))
     return summary

@@ -115,7 +115,9 @@ def resolve_tree(
         if not path.is_file():
             raise ConfigError([("config", f"no such file: {path}")])
         try:
-            file_data = tomllib.loads(path.read_text())
+            file_data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except UnicodeDecodeError as err:
+            raise ConfigError([("config", f"{path} is not UTF-8 text (byte {err.start}): save it as UTF-8")]) from None
         except tomllib.TOMLDecodeError as err:
             raise ConfigError([("config", f"{path} is not valid TOML: {err}")]) from None
     file_preset = file_data.pop("preset", None)
