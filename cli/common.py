@@ -9,7 +9,9 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from cdpr_ti.config import PRESETS, Config, ConfigError, load_config
+from cdpr_ti import run_dir as rd
+from cdpr_ti.config import PRESETS, Config, ConfigError, load_config, make_config
+from cdpr_ti.run_dir import RunFileError
 
 out = Console()
 err = Console(stderr=True)
@@ -19,26 +21,68 @@ ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="TOML 
 SetOpt = Annotated[Optional[list[str]], typer.Option("--set", "-s", help="Override one field: section.field=value (repeatable).")]
 
 
-def fail(problems: list[tuple[str, str]], code: int = 2):
-    err.print("[bold red]invalid configuration[/]")
+def fail(problems: list[tuple[str, str]], code: int = 2, title: str = "invalid configuration"):
+    """Print each (option, field or file; message) under ``title`` and exit with ``code`` (2: bad input)."""
+    err.print(f"[bold red]{escape(title)}[/]")
     for path, msg in problems:
         err.print(f"  [yellow]{escape(path)}[/]: {escape(msg)}")
     raise typer.Exit(code)
 
 
+def fail_run_file(e: RunFileError):
+    """Exit 2 naming a run-directory file that does not load."""
+    fail([(str(e.path), e.reason)], title="unreadable run directory file")
+
+
+def load_run_config(run: Path, overrides: list[str] | None = None, option: str = "RUN_DIR") -> Config:
+    """A run directory's config.toml with ``overrides``, or exit 2 naming ``option``, the file or its fields."""
+    if not (run / rd.CONFIG_FILE).is_file():
+        fail([(option, f"no {rd.CONFIG_FILE} in {run} (is it a cdpr-ti run directory?)")])
+    try:
+        return load_config(path=run / rd.CONFIG_FILE, overrides=overrides or [])
+    except ConfigError as e:
+        fail([(f"{run / rd.CONFIG_FILE}: {p}", m) for p, m in e.problems])
+
+
+def driving_config(runs: list[Path], preset: str | None, config: Path | None, overrides: list[str] | None,
+                   evaluation: dict) -> Config:
+    """The configuration agents are driven with: ``--preset``/``--config`` if given, else the first run's
+    config.toml (a preset alone when there is no run), with ``--set`` and then the ``evaluation.*`` options
+    ``{"robots": 100, ...}`` applied; exit 2 naming what does not fit (also a CUDA arch without a GPU)."""
+    for run in runs:
+        if not (run / rd.CONFIG_FILE).is_file():
+            fail([("RUN_DIR", f"{run} is not a cdpr-ti run directory (no {rd.CONFIG_FILE}); train one with 'cdpr-ti train'")])
+    base = resolve(preset, config, overrides) if preset or config or not runs else load_run_config(runs[0], overrides)
+    try:
+        cfg = make_config(base, overrides={f"evaluation.{k}": v for k, v in evaluation.items()})
+    except ConfigError as e:
+        fail(e.problems)
+    check_backend(cfg)
+    return cfg
+
+
 def load_agent(run: Path, which: str, missing_hint: str = ""):
-    """``Agent.load(run, which)``, or exit with a message naming RUN_DIR or the config field that does not fit."""
+    """``Agent.load(run, which)``, or exit 2 with a message naming RUN_DIR, the file or the config field."""
     from cdpr_ti.agent import Agent
-    from cdpr_ti.agent.policy import CONFIG_FILE
 
     try:
         return Agent.load(run, which=which)
     except FileNotFoundError as e:
         fail([("RUN_DIR", f"{e}{missing_hint}")])
+    except RunFileError as e:
+        fail_run_file(e)
     except ConfigError as e:
-        fail([(f"{run}/{CONFIG_FILE}: {p}", m) for p, m in e.problems])
-    except (RuntimeError, KeyError, ValueError) as e:
-        fail([("RUN_DIR", f"{run}: the policy does not load with its config.toml ({e})")])
+        fail([(f"{run / rd.CONFIG_FILE}: {p}", m) for p, m in e.problems])
+
+
+def check_backend(cfg: Config) -> None:
+    """Exit 2 naming simulation.arch when it asks for CUDA and there is none."""
+    from cdpr_ti.sim.backend import resolve_arch
+
+    try:
+        resolve_arch(cfg.simulation.arch)
+    except RuntimeError as e:
+        fail([("simulation.arch", str(e))])
 
 
 def check_output_path(option: str, path: Path | None) -> None:

@@ -10,9 +10,10 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cdpr_ti.config import ConfigError, load_config, make_config, to_toml
-from cli.common import (ConfigOpt, PresetOpt, SetOpt, check_output_path, err, fail, load_agent, out,
-                        resolve)
+from cdpr_ti.config import ConfigError, load_config, to_toml
+from cdpr_ti.run_dir import RunFileError
+from cli.common import (ConfigOpt, PresetOpt, SetOpt, check_backend, check_output_path, driving_config, err, fail,
+                        fail_run_file, load_agent, load_run_config, out, resolve)
 
 app = typer.Typer(help="Drive cable-driven parallel robots of unknown geometry. Every command reads the same configuration (--preset, --config FILE, --set a.b=v).", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 config_app = typer.Typer(help="Show or check configurations.", no_args_is_help=True)
@@ -50,6 +51,7 @@ def simulate(
     if commands not in ("zero", "random"):
         fail([("--commands", f"must be 'zero' or 'random', got {commands!r}")])
     cfg = resolve(preset, config, set_)
+    check_backend(cfg)
     steps = steps or cfg.environment.max_steps
     with Progress(
         TextColumn("[bold]simulate"),
@@ -111,14 +113,32 @@ def train(
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", "-o", help="Output folder (default: runs/<name>).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue the interrupted run in this folder.")] = None,
 ):
-    """Train DDPG agents against the batched simulator; writes a run directory per agent."""
+    """Train DDPG agents against the batched simulator; writes a run directory per agent.
+
+    --resume DIR goes on from DIR's last checkpoint with DIR's config.toml (a run killed before its first
+    checkpoint starts over); --set training.total_steps=N extends it, nothing else may change."""
     import time as _time
 
-    from cdpr_ti.apps.train import PAPER_TARGETS
+    from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
+    from cdpr_ti.apps.train import PAPER_TARGETS, TrainingDiverged, training_device
     from cdpr_ti.apps.train import train as run_training
+    from cdpr_ti.run_dir import has_checkpoint
 
     if resume is not None:
-        jobs = [(None, resume)]
+        given = {"--preset": preset, "--config": config, "--target": target, "--targets": targets, "--run-dir": run_dir}
+        for option, value in given.items():
+            if value is not None:
+                fail([(option, "cannot be combined with --resume: a resumed run keeps its own config.toml and folder "
+                       "(only --set training.total_steps=N may extend it)")])
+        for item in set_ or []:
+            if item.split("=", 1)[0].strip() != "training.total_steps":
+                fail([(f"--set {item}", "cannot be combined with --resume: only training.total_steps may change "
+                       "(to extend the run)")])
+        if not resume.is_dir():
+            fail([("--resume", f"no such run directory: {resume}")])
+        jobs = [(load_run_config(resume, set_, "--resume"), resume)]
+        if not has_checkpoint(resume):
+            err.print(f"{escape(str(resume))} has no checkpoint yet: the run starts over from its config.toml")
     else:
         cfg = resolve(preset, config, set_)
         if targets not in (None, "paper"):
@@ -133,9 +153,14 @@ def train(
                 fail(e.problems)
             name = "target_" + "_".join(f"{g:+.2f}" for g in goal)
             jobs.append((job_cfg, base / name if len(goals) > 1 else base))
+    for job_cfg, _ in jobs:
+        try:
+            training_device(job_cfg)
+        except ConfigError as e:
+            fail(e.problems)
     summaries = []
     for job_cfg, folder in jobs:
-        total = job_cfg.training.total_steps if job_cfg else None
+        total = job_cfg.training.total_steps
         with Progress(
             TextColumn(f"[bold]{folder}"),
             BarColumn(),
@@ -155,20 +180,22 @@ def train(
                 bar.update(task, completed=p.steps, total=p.total, info=info)
 
             try:
-                summary = run_training(job_cfg, folder, resume=job_cfg is None, on_progress=show)
+                summary = run_training(job_cfg, folder, resume=resume is not None, on_progress=show)
             except FileNotFoundError as e:
                 fail([("--resume", str(e))])
             except FileExistsError as e:
                 fail([("--run-dir", str(e))])
-            except ValueError as e:
-                if job_cfg is not None:
-                    raise
-                fail([("--resume", str(e))])
+            except RunFileError as e:
+                fail_run_file(e)
+            except ConfigError as e:
+                fail(e.problems)
+            except TrainingDiverged as e:
+                fail([(str(folder), str(e))], code=1, title="training diverged")
         summaries.append((folder, summary))
-    robots = sorted({(c.training.eval_robots if c else None) for c, _ in jobs} - {None})
+    robots = sorted({c.training.eval_robots for c, _ in jobs})
     title = f"{', '.join(map(str, robots))} unknown robots" if robots else "unknown robots"
     table = Table(title=f"Drive quality ({title}, drive constraints, compensator; best: latest, averaged or slow-averaged actor)")
-    for col in ("run", "valid points", "drives < 150", "directionality", "progress (m)", "wall (s)"):
+    for col in ("run", "valid points", f"drives {SHORT_DRIVE_LABEL}", "directionality", "progress (m)", "wall (s)"):
         table.add_column(col, justify="right")
     for folder, s in summaries:
         table.add_row(str(folder), f"{s.get('valid_fraction', float('nan')):.1%}", str(s.get("short_drives", "-")),
@@ -205,29 +232,16 @@ def evaluate(
     """Drive unknown robots with trained agents and model-based baselines; tables, JSON, .rrd, .npz, PNG."""
     import time as _time
 
-    from cdpr_ti.agent.policy import CONFIG_FILE
     from cdpr_ti.apps.evaluate import agent_config, evaluate as run_evaluation, save_json, save_trajectories
 
-    overrides: dict = {}
-    for key, value in (("robots", robots), ("seed", seed), ("policy", which), ("rotate_deg", rotate)):
-        if value is not None:
-            overrides[f"evaluation.{key}"] = value
+    options = {key: value for key, value in (("robots", robots), ("seed", seed), ("policy", which), ("rotate_deg", rotate))
+               if value is not None}
     if no_compensator:
-        overrides["evaluation.compensator"] = False
+        options["compensator"] = False
     if no_baselines:
-        overrides["evaluation.baselines"] = False
+        options["baselines"] = False
     runs = runs or []
-    for run in runs:
-        if not (run / CONFIG_FILE).is_file():
-            fail([("RUN_DIR", f"{run} is not a cdpr-ti run directory (no {CONFIG_FILE}); train one with 'cdpr-ti train'")])
-    try:
-        if preset or config or not runs:
-            base = load_config(preset=preset, path=config, overrides=set_ or [])
-        else:
-            base = load_config(path=runs[0] / CONFIG_FILE, overrides=set_ or [])
-        cfg = make_config(base, overrides=overrides)
-    except ConfigError as e:
-        fail(e.problems)
+    cfg = driving_config(runs, preset, config, set_, options)
     labels = [run.name for run in runs]
     if len(set(labels)) < len(labels):
         labels = [str(run) for run in runs]
@@ -273,6 +287,8 @@ def evaluate(
 
 def _print_evaluation(result) -> None:
     """Three narrow tables: drive quality per driver, tensions and orientation per driver, coverage per group."""
+    from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
+
     cfg = result.config
     mech, ev = cfg.mechanism, cfg.evaluation
     groups = list(result.groups.items())
@@ -291,7 +307,7 @@ def _print_evaluation(result) -> None:
         out.print(t)
 
     table(f"Drive quality: {ev.robots} robots with unknown anchors (seed {ev.seed}), {cfg.environment.max_steps} steps",
-          ["driver", "valid", "< 150", "direction", "progress m", "heading deg", "rope mm/step"],
+          ["driver", "valid", SHORT_DRIVE_LABEL, "direction", "progress m", "heading deg", "rope mm/step"],
           lambda m: [f"{m['valid_fraction']:.1%}", str(m["short_drives"]), f"{m['directionality']:.2f}",
                      f"{m['progress']:.3f}", f"{m['heading_deg']:+.0f}" if "heading_deg" in m else "",
                      f"{m['rope_speed'] * 1e3:.2f}"])
@@ -351,3 +367,11 @@ def export(
 
 
 # Command groups of their own modules register here.
+from cli.sweep import register as _register_sweep
+_register_sweep(app)
+from cli.identify import register as _register_identify
+_register_identify(app)
+from cli.robustness import register as _register_robustness
+_register_robustness(app)
+from cli.rig import register as _register_rig
+_register_rig(app)

@@ -11,7 +11,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.common import ConfigOpt, PresetOpt, SetOpt, check_backend, check_output_path, err, fail, load_agent, load_run_config, out, resolve
+from cli.common import ConfigOpt, PresetOpt, SetOpt, check_output_path, driving_config, err, fail, load_agent, out
 
 
 def _values(option: str, text: str | None, convert, default: tuple) -> tuple:
@@ -72,10 +72,8 @@ def register(app: typer.Typer) -> None:
         png: Annotated[Optional[Path], typer.Option(help="Write a heat map PNG here.")] = None,
     ):
         """Drive unknown robots under every combination of rope law, damping, stiffness, sensor noise and delay."""
-        from cdpr_ti.agent.policy import CONFIG_FILE
         from cdpr_ti.apps.evaluate import agent_config
         from cdpr_ti.apps.robustness import GridAxes, robustness_grid, save_json
-        from cdpr_ti.config import ConfigError, make_config
 
         default = GridAxes()
         axes = GridAxes(
@@ -88,17 +86,9 @@ def register(app: typer.Typer) -> None:
         problems = axes.problems()
         if problems:
             fail([(f"--{axis}", msg) for axis, msg in problems], title="invalid option")
-        overrides = {f"evaluation.{k}": v for k, v in (("robots", robots), ("seed", seed), ("policy", which)) if v is not None}
+        options = {k: v for k, v in (("robots", robots), ("seed", seed), ("policy", which)) if v is not None}
         runs = runs or []
-        for run in runs:
-            if not (run / CONFIG_FILE).is_file():
-                fail([("RUN_DIR", f"{run} is not a cdpr-ti run directory (no {CONFIG_FILE}); train one with 'cdpr-ti train'")])
-        base = resolve(preset, config, set_) if preset or config or not runs else load_run_config(runs[0], set_)
-        try:
-            cfg = make_config(base, overrides=overrides)
-        except ConfigError as e:
-            fail(e.problems)
-        check_backend(cfg)
+        cfg = driving_config(runs, preset, config, set_, options)
         if not runs and no_baselines:
             fail([("RUN_DIR", "nothing to drive: give run directories of trained agents or drop --no-baselines")])
         for option, path in (("--json", json_path), ("--png", png)):

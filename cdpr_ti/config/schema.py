@@ -91,8 +91,75 @@ class Mechanism(Section):
         return len(self.anchors)
 
 
+Interval = Annotated[list[NonNegative], Field(min_length=2, max_length=2)]
+StepInterval = Annotated[list[Annotated[int, Field(ge=0, le=8)]], Field(min_length=2, max_length=2)]
+
+
+def _check_intervals(section: Section, positive: tuple[str, ...] = ()) -> None:
+    """ValueError naming the first [low, high] field of ``section`` with low > high (or low <= 0 where positive)."""
+    for name, value in section:
+        if isinstance(value, list) and len(value) == 2 and not isinstance(value[0], list):
+            if value[0] > value[1]:
+                raise ValueError(f"{name}: [low, high] needs low <= high, got {value}")
+            if name in positive and value[0] <= 0:
+                raise ValueError(f"{name}: needs low > 0, got {value}")
+
+
+class PhysicsRandomization(Section):
+    """Per-robot rope and platform physics, drawn with the anchors (None everywhere: every robot has the nominal
+    mechanism values and simulation.damping_rate, today's behaviour)."""
+
+    stiffness: Interval | None = Field(None, description="[low, high] of the rope stiffness k, N/m, log-uniform (None: mechanism.rope_stiffness).")
+    damping: Interval | None = Field(None, description="[low, high] of the rope damping c, N s/m, log-uniform (None: mechanism.rope_damping).")
+    mass: Interval | None = Field(None, description="[low, high] of the platform mass, kg, uniform; the inertia scales with it (None: mechanism.mass).")
+    target_pretension: Interval | None = Field(
+        None, description="[low, high] of the pretension aimed at in every rope at Pos0, N, uniform (None: mechanism.target_pretension).")
+    total_rate_share: Annotated[float, Field(ge=0, le=1)] | None = Field(
+        None, description="Share of robots whose rope damping acts on the total elongation rate, winch speed included "
+        "(the rest: on dL/dt) (None: all as simulation.damping_rate).")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        _check_intervals(self, positive=("stiffness", "damping", "mass"))
+        return self
+
+    @property
+    def active(self) -> bool:
+        return any(value is not None for _, value in self)
+
+
+class SensorRandomization(Section):
+    """Per-robot sensor noise and delay drawn at each episode (None: environment.sensors for every robot)."""
+
+    pose_noise_mm: Interval | None = Field(None, description="[low, high] of the position noise std, mm, uniform.")
+    pose_noise_deg: Interval | None = Field(None, description="[low, high] of the orientation noise std, deg, uniform.")
+    tension_noise: Interval | None = Field(None, description="[low, high] of the tension noise std, N, uniform.")
+    pose_delay: StepInterval | None = Field(None, description="[low, high] of the pose delay, control steps, uniform integers.")
+    tension_delay: StepInterval | None = Field(None, description="[low, high] of the tension delay, control steps, uniform integers.")
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        _check_intervals(self)
+        return self
+
+    @property
+    def active(self) -> bool:
+        return any(value is not None for _, value in self)
+
+
+class Sensors(Section):
+    """What the agent and the compensator measure: the true pose and tensions, delayed and with white Gaussian noise
+    (constraints and reward always use the true state). Zero everywhere: exact, current measurements."""
+
+    pose_noise_mm: NonNegative = Field(0.0, description="Std of the noise on each position coordinate, mm.")
+    pose_noise_deg: NonNegative = Field(0.0, description="Std of the noise on each Euler angle, deg.")
+    tension_noise: NonNegative = Field(0.0, description="Std of the noise on each rope tension, N.")
+    pose_delay: Annotated[int, Field(ge=0, le=8)] = Field(0, description="Age of the pose measurement, control steps (a camera).")
+    tension_delay: Annotated[int, Field(ge=0, le=8)] = Field(0, description="Age of the tension measurement, control steps (a DAQ).")
+
+
 class Randomization(Section):
-    """How the unknown anchors of simulated robots are drawn."""
+    """How the unknown anchors (and optionally the physics and sensors) of simulated robots are drawn."""
 
     cube_edge: NonNegative = Field(
         0.5, description="d_rnd: each anchor is drawn uniformly in a cube of this edge centred on its nominal point, m."
@@ -106,6 +173,8 @@ class Randomization(Section):
         description="A drawn robot without a feasible pretension is redrawn ('redraw') or kept, frozen and flagged ('flag').",
     )
     max_redraws: Annotated[int, Field(ge=1)] = Field(100, description="Give up after this many redraws of one robot.")
+    physics: PhysicsRandomization = Field(default_factory=PhysicsRandomization)
+    sensors: SensorRandomization = Field(default_factory=SensorRandomization)
 
 
 class Simulation(Section):
@@ -169,6 +238,7 @@ class Environment(Section):
         "below F_min or the pose leaves Pos0 +- Pos_b.",
     )
     observation: Observation = Field(default_factory=Observation)
+    sensors: Sensors = Field(default_factory=Sensors)
 
     @property
     def max_steps(self) -> int:
@@ -333,6 +403,10 @@ class Evaluation(Section):
     )
 
 
+from cdpr_ti.config.identification import Identification  # noqa: E402  (its sections build on the ones above)
+from cdpr_ti.config.rig import Rig  # noqa: E402  (its sections build on the ones above)
+
+
 class Config(Section):
     """Root of the configuration tree."""
 
@@ -345,12 +419,20 @@ class Config(Section):
     agent: Agent = Field(default_factory=Agent)
     training: Training = Field(default_factory=Training)
     evaluation: Evaluation = Field(default_factory=Evaluation)
+    identification: Identification = Field(default_factory=Identification)
+    rig: Rig = Field(default_factory=Rig)
 
     @model_validator(mode="after")
     def _nominal_geometry_is_drivable(self) -> "Config":
         from cdpr_ti.sim.geometry import check_nominal_geometry
 
         check_nominal_geometry(self.mechanism)
+        start = self.mechanism.initial_pose[:3]
+        if np.linalg.norm(np.subtract(self.environment.target, start)) < 1e-6:
+            raise ValueError(
+                f"environment.target {self.environment.target} is Pos0's position (mechanism.initial_pose[:3] = "
+                f"{start}): the drive direction is undefined; choose a target away from Pos0"
+            )
         fast = [v for v in self.evaluation.baseline_speeds if v > self.environment.action_bound]
         if fast:
             raise ValueError(
