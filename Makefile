@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 TORCH_SPEC ?= torch==2.13.0
 TORCH_ARGS ?=
 
-.PHONY: install demo test test-all bench clean
+.PHONY: install demo test bench clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,11 +24,10 @@ demo: install
 	$(VENV)/bin/cdpr-ti train --target 0.8,0,0.75 -o runs/demo
 	$(VENV)/bin/cdpr-ti evaluate runs/demo --rrd recordings/demo.rrd --png recordings/demo.png
 
+# The fast suite, then the slow checks (a real small training end to end, lifecycle kills) as their own step.
 test: install
 	$(PY) -m pytest -q
-
-test-all: install
-	$(PY) -m pytest -q -m "slow or not slow"
+	$(PY) -m pytest -q -m slow
 
 bench: install
 	$(PY) benchmarks/sim_throughput.py

@@ -22,7 +22,6 @@ an order of magnitude, not a like-for-like speed-up.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
@@ -32,8 +31,8 @@ from rich.console import Console
 from rich.table import Table
 
 from cdpr_ti.agent import Agent
-from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
-from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors, policy_controller
+from cdpr_ti import run_dir as rd
+from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL, drive_config, evaluation_anchors, policy_controller
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_grid
 from cdpr_ti.apps.train import PAPER_TARGETS, row_qualities, train
 from cdpr_ti.config import load_config
@@ -58,7 +57,7 @@ def run_one(overrides: list[str], run_dir: Path) -> dict:
     start = time.perf_counter()
     summary = train(cfg, run_dir)
     wall = time.perf_counter() - start
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
+    rows = rd.read_metrics(run_dir / rd.METRICS_FILE)
     first = next(({**r, **goal_quality(r)} for r in rows if goal_quality(r)), None)
     agent = Agent.load(run_dir, which="best")
     held_out = held_out_nominal(cfg, agent)
