@@ -1,6 +1,6 @@
 """Speed-up of the local sweep backend: the same sweep of short trainings with 2 workers against 1 worker.
 
-    python benchmarks/sweep_speedup.py [--trials 4] [--steps 2000]
+    python benchmarks/sweep_speedup.py [--trials 4] [--steps 20000]
 
 Each worker is pinned to one thread (torch and Taichi). A one-trial warm-up sweep first fills Taichi's kernel
 cache, so that neither timed sweep pays the first compile alone. Prints both wall times and the ratio; on a machine
@@ -41,7 +41,7 @@ def timed(sweep: SweepFile, directory: Path, workers: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=4, help="trainings per sweep")
-    parser.add_argument("--steps", type=int, default=2000, help="transitions per training")
+    parser.add_argument("--steps", type=int, default=20000, help="transitions per training")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         timed(short_trainings(1, 200), Path(tmp) / "warm_up", 1)

@@ -9,9 +9,9 @@ replay buffer, the observation normalizer, gradient steps, drive-quality evaluat
 host time shown apart) and checkpoints; "loop, other" is the remainder. Ratios within one process, so they hold
 on any machine only as shares, not as absolute speeds.
 
-``--micro`` then times two candidate savings inside a gradient step against the step as written, same process,
-same networks and batch (neither changes the learning maths): the actor step's backward with the critic's
-weights frozen (their gradients are computed and then discarded today) and Adam with ``foreach`` / ``fused``.
+``--micro`` then times two savings inside a gradient step against the step without them, same process, same
+networks and batch (neither changes the learning maths; DDPG uses both since 0.3): the actor step's backward with
+the critic's weights frozen (else their gradients are computed and discarded) and Adam with ``foreach`` / ``fused``.
 """
 
 from __future__ import annotations
@@ -107,9 +107,9 @@ def micro(cfg, console: Console, repeats: int = 200) -> None:
         return run
 
     params = list(agent.critic.parameters())
-    rows = [("actor step backward, as written (critic weight gradients too)", time_calls(actor_step(False), repeats)),
-            ("actor step backward, critic weights frozen", time_calls(actor_step(True), repeats))]
-    for name, kwargs in (("Adam default", {}), ("Adam foreach", {"foreach": True}), ("Adam fused", {"fused": True})):
+    rows = [("actor step backward, critic weight gradients too", time_calls(actor_step(False), repeats)),
+            ("actor step backward, critic weights frozen (used)", time_calls(actor_step(True), repeats))]
+    for name, kwargs in (("Adam default", {}), ("Adam foreach", {"foreach": True}), ("Adam fused (used)", {"fused": True})):
         try:
             rows.append((f"critic step with {name}", time_calls(critic_step(torch.optim.Adam(params, lr=1e-3, **kwargs)), repeats)))
         except (RuntimeError, TypeError) as e:

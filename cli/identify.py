@@ -185,9 +185,25 @@ def reconstruct(
     set_: SetOpt = None,
     robots: Annotated[int, typer.Option(help="Simulated robots with unknown anchors (seed evaluation.seed).")] = 20,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the numbers as JSON here.")] = None,
+    twin: Annotated[bool, typer.Option("--twin", help="Run the loop on the rig's digital twin instead (its own "
+                                       "process; hidden anchors from rig.twin; sensor noise of identification.noise).")] = False,
+    on_rig: Annotated[bool, typer.Option("--rig", help="Run the loop on the rig of the configuration (rig.* ports).")] = False,
+    goals: Annotated[int, typer.Option(min=0, max=729, help="--twin / --rig: goal drives of the hand-over, spread over "
+                                       "the planner's goal grid.")] = 4,
+    out_dir: Annotated[Path | None, typer.Option("--out", "-o", help="--twin / --rig: session folder (default: "
+                                                 "rig.logging.folder/reconstruct-<time>).")] = None,
 ):
-    """The whole loop on simulated robots: drive, add sensor noise, identify, hand over to the planner; tables."""
+    """The whole loop: drive, identify, hand over to the planner. On simulated robots (sensor noise added), or with
+    --twin / --rig on one rig in one session (each drive retraced back to Pos0 before the next); tables."""
     import json
+
+    if twin or on_rig:
+        if twin and on_rig:
+            fail([("--twin / --rig", "choose one: the digital twin or the configured rig")])
+        if not runs:
+            fail([("RUNS", "a rig session is driven by agents: give at least one run directory")])
+        _reconstruct_on_rig(resolve(preset, config, set_), runs, twin, goals, out_dir, json_path)
+        return
 
     from cdpr_ti.apps.drive_quality import evaluation_anchors
     from cdpr_ti.apps.identify import drive_robots
@@ -227,6 +243,85 @@ def reconstruct(
                 "hand_over": result["hand_over"], "goals": np.asarray(result["goals"]).tolist()}
         atomic_write_bytes(json_path, json.dumps(data, indent=2).encode())
         out.print(f"wrote {escape(str(json_path))}")
+
+
+def _reconstruct_on_rig(cfg, runs: list[Path], twin: bool, goal_count: int, out_dir: Path | None,
+                        json_path: Path | None) -> None:
+    """``reconstruct --twin`` / ``--rig``: one session on one rig; tables; exit 1 if a fault ended it early."""
+    import json
+    import signal
+    import time
+
+    from cdpr_ti.apps.planner import goal_grid
+    from cdpr_ti.atomic import atomic_write_bytes
+    from cdpr_ti.config import load_config, make_config, to_toml
+    from cli.rig import _device_failure
+    from rig.drive import unset_ports
+    from rig.errors import RigError
+    from rig.reconstruct import reconstruct_rig, result_summary, spread_goals
+    from rig.twin import spawn_twin
+
+    check_output_path("--json", json_path)
+    agents = [(run.name, load_agent(run, cfg.evaluation.policy)) for run in runs]
+    folder = out_dir or Path(cfg.rig.logging.folder) / time.strftime("reconstruct-%Y%m%d-%H%M%S", time.gmtime())
+    folder.mkdir(parents=True, exist_ok=True)
+    goals = spread_goals(goal_grid(cfg), goal_count, np.asarray(cfg.mechanism.initial_pose[:3])) if goal_count else np.zeros((0, 3))
+    proc, truth = None, None
+    if twin:
+        tw, noise = cfg.rig.twin, cfg.identification.noise
+        sensors = {} if (tw.pose_noise or tw.angle_noise or tw.tension_noise) else {  # the noise the estimator assumes
+            "rig.twin.pose_noise": noise.pose_mm * 1e-3, "rig.twin.angle_noise": np.radians(noise.angle_deg),
+            "rig.twin.tension_noise": noise.tension}
+        # A fault of a twin session is latched in its own folder: it does not block the real rig (or the next twin).
+        cfg = make_config(cfg, overrides={"rig.safety.latch_file": str(folder / "rig.fault")})
+        base = folder / "twin_config.toml"
+        atomic_write_bytes(base, to_toml(cfg).encode())
+        err.print("starting the digital twin ...", style="dim")
+        try:
+            proc, client = spawn_twin([f"{k}={v}" for k, v in sensors.items()], folder, base=base)
+        except RuntimeError as e:
+            fail([("rig.twin", str(e))])
+        cfg = load_config(path=client)
+        truth = np.asarray(json.loads((folder / "anchors.json").read_text())["anchors"], dtype=float)
+    elif problems := unset_ports(cfg):
+        fail(problems)
+    try:
+        with Progress(TextColumn("[bold]{task.fields[info]}"), BarColumn(), MofNCompleteColumn(), TextColumn("periods"),
+                      TimeElapsedColumn(), console=err, transient=True) as bar:
+            task = bar.add_task("session", total=None, info="connecting")
+            result = reconstruct_rig(cfg, agents, goals, folder, truth,
+                                     on_drive=lambda label, steps: bar.reset(task, total=steps + 1, info=label),
+                                     on_period=lambda r: bar.update(task, completed=r["k"] + 1))
+    except RigError as e:
+        _device_failure(e)
+    finally:
+        if proc is not None:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=30)
+    t = Table(title=f"Session on {'the digital twin' if twin else 'the rig'} ({escape(str(folder))})", title_justify="left")
+    for col in ("drive", "points", "of", "stop"):
+        t.add_column(col, justify="left" if col in ("drive", "stop") else "right")
+    for d in result.drives:
+        stop = d.outcome.summary["stop"]
+        t.add_row(escape(f"{d.kind} {d.label}"), str(d.outcome.summary["points"]), str(d.outcome.summary["steps"] + 1),
+                  "complete" if stop is None else escape(f"{stop['kind']}: {stop['reason']}"))
+    out.print(t)
+    if result.identified is not None:
+        _print_result(result.identified, [], "Identified from the agents' drives")
+    if result.hand_over:
+        h = Table(title="Hand-over: the planner with the identified geometry", title_justify="left")
+        for col in ("goal m", "planned", "valid", "final error mm", "tracking mm", "reached"):
+            h.add_column(col, justify="right")
+        for row in result.hand_over:
+            h.add_row(", ".join(f"{v:+.2f}" for v in row["goal"]), f"{row['planned_reach']:.0%}", f"{row['valid_fraction']:.1%}",
+                      f"{row['final_error_mm']:.2f}", f"{row['tracking_mm']:.2f}", "yes" if row["reached"] else "no")
+        out.print(h)
+    out.print(f"session folder: {escape(str(folder))} (robot.toml, reconstruct.json, one folder per drive)")
+    if json_path:
+        atomic_write_bytes(json_path, json.dumps(result_summary(result, truth), indent=2, default=float).encode())
+    if result.stopped:
+        err.print(f"the session ended early: {escape(result.stopped)}", style="bold red")
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from cdpr_ti.apps.drive_quality import drive_config, quality
 from cdpr_ti.apps.evaluate import agent_config
@@ -25,6 +26,7 @@ from rig.loop import (
 )
 from rig.modbus_daq import TensionDaq
 from rig.odrive import WinchGroup
+from rig.safety import State
 
 
 def unset_ports(cfg: Config) -> list[tuple[str, str]]:
@@ -114,39 +116,74 @@ def run_folder(cfg: Config, out: str | Path | None) -> Path:
     return Path(out) if out is not None else Path(cfg.rig.logging.folder) / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
 
 
+class RigSession:
+    """One connection to a rig for one or more drives: connect, release the winches and tare, enable and home at
+    Pos0 once (so the rope commands of every drive share one zero), then :meth:`drive` as often as wanted; closing
+    disconnects. ``log`` records the set-up (a single drive's own log, or a session log)."""
+
+    def __init__(self, cfg: Config, log: RunLog, dry_run: bool = False):
+        self.cfg, self.log, self.dry_run = cfg, log, dry_run
+        # One observation per period: torch's thread pool only adds latency, and on a busy machine its threads wait
+        # for cores (measured: 24-34 ms per agent call with 2 threads and both cores taken, 0.6 ms with one).
+        torch.set_num_threads(1)
+        self.driver = RigDriver(cfg, WinchGroup(cfg.rig.winches), TensionDaq(cfg.rig.daq), open_pose_source(cfg), log,
+                                dry_run=dry_run)
+
+    def __enter__(self) -> RigSession:
+        try:
+            self.driver.connect()
+            self.driver.tare()
+            self.driver.make_ready()
+        except RigError as e:
+            self.log.event("error", state=self.driver.safety.state.value, reason=str(e))
+            self.driver.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.driver.close()
+
+    def drive(self, settings: Config, policy, label: str, log: RunLog, steps: int | None = None,
+              compensate: bool | None = None, on_period: Callable[[dict], None] | None = None) -> Outcome:
+        """One drive of ``policy`` with ``settings`` (already :func:`drive_settings`) recorded into ``log`` (closed
+        here); then its trajectory, summary and recording in log.folder."""
+        self.driver.recorder = log if on_period is None else _Forwarding(log, on_period)
+        start = time.perf_counter()
+        try:
+            result = self.driver.drive(policy, steps, settings=settings, compensate=compensate)
+        except RigError as e:
+            log.event("error", state=self.driver.safety.state.value, reason=str(e))
+            raise
+        finally:
+            if log is not self.log:
+                log.close()
+        if self.driver.safety.state is State.HOLDING:
+            self.driver.safety.to(State.READY)  # the next drive of this session may start
+        target = np.asarray(settings.environment.target, dtype=float)
+        summary = {
+            "label": label, "dry_run": self.dry_run, "state": result.state.value,
+            "stop": None if result.fault is None else {"kind": result.fault.kind, "reason": result.fault.reason,
+                                                       "period": result.fault.period},
+            "points": int(result.drives.valid[0].sum()), "steps": result.drives.max_steps,
+            "quality": quality(result.drives, target),
+            "skipped_deadlines": result.skipped, "overruns": result.overruns,
+            "timing": timing_summary(result.timings, result.lateness, loop_period(settings), STAGES),
+        }
+        evaluation = rig_evaluation(settings, result.drives, label, time.perf_counter() - start)
+        written = write_results(log.folder, settings, evaluation, summary, settings.rig.logging.rerun)
+        return Outcome(log.folder, result, summary, written)
+
+
 def drive_agent(cfg: Config, agent, label: str, folder: Path, dry_run: bool = False, steps: int | None = None,
                 on_period: Callable[[dict], None] | None = None) -> Outcome:
     """One drive of ``agent`` with ``cfg`` (already :func:`drive_settings`) into ``folder``: connect, release the
     winches and tare, enable and home at Pos0, drive, stop; then the trajectory, summary and recording."""
     log = RunLog(folder, cfg)
-    recorder = log if on_period is None else _Forwarding(log, on_period)
-    driver = RigDriver(cfg, WinchGroup(cfg.rig.winches), TensionDaq(cfg.rig.daq), open_pose_source(cfg), recorder,
-                       dry_run=dry_run)
-    start = time.perf_counter()
     try:
-        driver.connect()
-        driver.tare()
-        driver.make_ready()
-        result = driver.drive(agent, steps)
-    except RigError as e:
-        log.event("error", state=driver.safety.state.value, reason=str(e))
-        raise
+        with RigSession(cfg, log, dry_run) as session:
+            return session.drive(cfg, agent, label, log, steps, on_period=on_period)
     finally:
-        driver.close()
         log.close()
-    target = np.asarray(cfg.environment.target, dtype=float)
-    summary = {
-        "label": label, "dry_run": dry_run, "state": result.state.value,
-        "stop": None if result.fault is None else {"kind": result.fault.kind, "reason": result.fault.reason,
-                                                   "period": result.fault.period},
-        "points": int(result.drives.valid[0].sum()), "steps": result.drives.max_steps,
-        "quality": quality(result.drives, target),
-        "skipped_deadlines": result.skipped, "overruns": result.overruns,
-        "timing": timing_summary(result.timings, result.lateness, loop_period(cfg), STAGES),
-    }
-    evaluation = rig_evaluation(cfg, result.drives, label, time.perf_counter() - start)
-    written = write_results(folder, cfg, evaluation, summary, cfg.rig.logging.rerun)
-    return Outcome(folder, result, summary, written)
 
 
 class _Forwarding:

@@ -290,9 +290,15 @@ class RigDriver:
             return "tracking", why
         return None
 
-    def drive(self, policy: Policy, steps: int | None = None) -> DriveResult:
-        """Drive from Pos0 for ``steps`` commands (default rig.loop.steps or Tf/Ts); ready -> holding or fault."""
-        cfg, n = self.cfg, self.n
+    def drive(self, policy: Policy, steps: int | None = None, settings: Config | None = None,
+              compensate: bool | None = None) -> DriveResult:
+        """Drive for ``steps`` commands (default rig.loop.steps or Tf/Ts); ready -> holding or fault.
+
+        The rope commands go on from the last setpoint (0 at home, Pos0), so the drives of one connection share one
+        zero. ``settings``: this drive's environment (observation, target, action bound, compensator) when it is not
+        the driver's configuration (several agents in one session); ``compensate``: switch the compensator off
+        (False) or on, else as the settings say."""
+        cfg, n = settings or self.cfg, self.n
         T = steps or cfg.rig.loop.steps or cfg.environment.max_steps
         self.safety.to(State.DRIVING)
         self.recorder.event("state", state="driving", steps=T, dry_run=self.dry_run)
@@ -304,8 +310,8 @@ class RigDriver:
         timings, lateness = [], []
         builder = ObservationBuilder(cfg, 1)
         bound = cfg.environment.action_bound
-        compensate = compensator_active(cfg)
-        d = np.zeros(n)
+        compensate = compensator_active(cfg) if compensate is None else compensate
+        d = self.sent.copy()
         last_action = np.zeros(n)
         scheduler = DeadlineScheduler(self.period, cfg.rig.loop.max_overruns)
         fault: Fault | None = None
@@ -394,6 +400,7 @@ class RigDriver:
         if not self.dry_run:
             try:
                 held = self.winches.hold()
+                self.sent = np.asarray(held, dtype=float).copy()
                 self.recorder.device("hold", lengths=held.tolist())
             except (RigError, ValueError) as e:
                 self.recorder.device("hold from the encoders failed; holding the last setpoint", error=str(e))

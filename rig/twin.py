@@ -208,13 +208,16 @@ class Twin:
         self.close()
 
 
-def spawn_twin(overrides: list[str], folder: Path, timeout: float = 600.0) -> tuple[subprocess.Popen, Path]:
-    """``cdpr-ti rig twin`` in a process of its own (``--set`` overrides), its driver configuration written to
-    folder/rig.toml and its hidden anchors to folder/anchors.json; returns (process, configuration path) once it
-    serves. Stop it with SIGINT."""
+def spawn_twin(overrides: list[str], folder: Path, timeout: float = 600.0,
+               base: Path | None = None) -> tuple[subprocess.Popen, Path]:
+    """``cdpr-ti rig twin`` in a process of its own (configuration file ``base``, then ``--set`` overrides), its
+    driver configuration written to folder/rig.toml and its hidden anchors to folder/anchors.json; returns (process,
+    configuration path) once it serves. Stop it with SIGINT."""
     config = Path(folder) / "rig.toml"
     args = [sys.executable, "-c", "from cli.main import app; app()", "rig", "twin", "--write-config", str(config),
             "--anchors", str(Path(folder) / "anchors.json")]
+    if base is not None:
+        args += ["--config", str(base)]
     for item in overrides:
         args += ["--set", item]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=Path(__file__).parent.parent)

@@ -154,3 +154,23 @@ def test_trajectory_file_and_json_round_trip(small_evaluation, tmp_path):
     assert data["robots"] == 3 and len(data["sets"]) == len(small_evaluation.sets)
     assert data["groups"]["agent"]["cells"] >= 1
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_rotated_robots_without_the_transform_are_driven_in_the_world_frame():
+    """evaluation.rotate_without_transform: the same turned robots, the agent seeing world coordinates and heading
+    for its own target: the drives of the turned anchors with no frame given (independent drive() call)."""
+    from cdpr_ti.apps.evaluate import evaluate
+
+    cfg = make_config(CFG, overrides={"evaluation.robots": 3, "evaluation.rotate_deg": 90.0,
+                                      "evaluation.rotate_without_transform": True, "evaluation.baselines": False,
+                                      "evaluation.compare_compensator": False, "environment.episode_duration": 0.5})
+    agent = fixed_policy(DriveTask(cfg, 1).obs_dim, MECH.num_cables)
+    agent.config = make_config(cfg, overrides={"environment.target": [0.0, 0.8, 0.75]})
+    ev = evaluate(cfg, [("agent_y", agent)])
+    assert list(ev.groups) == ["agent", "agent, robots rotated 90 deg", "agent, robots rotated 90 deg, no transform"]
+    raw = ev.sets[2]
+    np.testing.assert_allclose(raw.target, [0.0, 0.8, 0.75])  # its own target, not the turned one
+    turned_anchors = ev.sets[0].drives.anchors @ rotation_z(math.radians(90.0)).T
+    reference = drive(drive_config(agent.config), policy_controller(agent.act), turned_anchors)
+    np.testing.assert_allclose(raw.drives.poses, reference.poses, atol=1e-9)
+    assert not np.allclose(raw.drives.poses, ev.sets[1].drives.poses)  # the transform changes what the agent does

@@ -201,6 +201,11 @@ def evaluate(
                               speed=None),
                          lambda a=agent, c=drive_config(acfg, ev.compensator), w=turned, y=yaw:
                          drive(c, policy_controller(a.act), w, frame_yaw=y)))
+            if ev.rotate_without_transform:
+                jobs.append((dict(group=f"agent, robots rotated {ev.rotate_deg:g} deg, no transform", label=label,
+                                  kind="agent", target=target, compensator=ev.compensator, frame_yaw_deg=0.0, speed=None),
+                             lambda a=agent, c=drive_config(acfg, ev.compensator), w=turned:
+                             drive(c, policy_controller(a.act), w)))
     if ev.baselines:
         dcfg = drive_config(cfg, ev.compensator)
         nominal = np.asarray(cfg.mechanism.anchors, dtype=float)[None]

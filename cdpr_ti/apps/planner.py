@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_ti.config import Config
+from cdpr_ti.config import Config, make_config
 from cdpr_ti.envs.task import DriveTask, compensator_active
 from cdpr_ti.sim.geometry import rope_lengths, tension_distribution
 
@@ -136,8 +136,12 @@ def velocity_profile(arc: np.ndarray, limit: np.ndarray, accel: float) -> np.nda
 
 def plan_to_goals(cfg: Config, believed: np.ndarray, goals: np.ndarray, steps: int | None = None) -> Plan:
     """Plan R robots from Pos0 to goal poses (R, 6) (or positions (R, 3), orientation of Pos0) under believed
-    anchors (R, n, 3) or (1, n, 3); ``steps`` control steps (default environment.max_steps)."""
-    mech, plan, Ts = cfg.mechanism, cfg.identification.planner, cfg.environment.control_period
+    anchors (R, n, 3) or (1, n, 3); ``steps`` control steps (default environment.max_steps). The planned tensions
+    keep planner.tension_margin more from both limits than mechanism.pretension_margin."""
+    plan = cfg.identification.planner
+    if plan.tension_margin:
+        cfg = make_config(cfg, overrides={"mechanism.pretension_margin": cfg.mechanism.pretension_margin + plan.tension_margin})
+    mech, Ts = cfg.mechanism, cfg.environment.control_period
     pose0 = np.asarray(mech.initial_pose, dtype=float)
     goals = goal_poses(cfg, goals)
     R = len(goals)

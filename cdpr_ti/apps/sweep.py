@@ -142,11 +142,12 @@ def trial_config(sweep: SweepFile, trial: TrialPlan, base: dict[str, Any] | None
 
 
 def _slug(group: str) -> str:
-    """A fixed metric prefix per evaluation group: '' for the agent, then no_compensator, rotated, nominal_1mm ..."""
+    """A fixed metric prefix per evaluation group: '' for the agent, then no_compensator, rotated (through the
+    turned frame), rotated_raw (without it), nominal_1mm ..."""
     if group == "agent":
         return ""
     if group.startswith("agent, robots rotated"):
-        return "rotated."
+        return "rotated_raw." if group.endswith("no transform") else "rotated."
     if group.startswith("agent, "):
         return group.removeprefix("agent, ").replace(" ", "_") + "."
     kind, speed = group.split(" model, ")

@@ -44,6 +44,10 @@ class Planner(Section):
     reach_tolerance: Positive = Field(
         0.01, description="A goal counts as reached when the drive ends valid within this distance of it, m."
     )
+    tension_margin: NonNegative = Field(
+        0.0, description="Extra margin inside [F_min, F_max] on top of mechanism.pretension_margin for the planned "
+        "tensions, N: room for the error of the believed geometry (a 1 mm rope-length error is k x 1 mm = 10 N)."
+    )
 
 
 class Identification(Section):
@@ -65,9 +69,21 @@ class Identification(Section):
     model_floor: Positive = Field(
         1.0e-5, description="Rope-length error of the model itself, m, added to the noise (keeps noise-free fits weighted)."
     )
+    min_elongation: NonNegative = Field(
+        1.0e-3, description="Rope samples whose integrated elongation is below this (near slack, where the rope law "
+        "is clipped) leave the kinematic relation, with the following five rope time constants, m."
+    )
     force_floor: Positive = Field(0.2, description="Force-balance error of the model itself, N.")
     smoothing: Annotated[int, Field(ge=5, le=51)] = Field(
         11, description="Window (points, odd) of the Savitzky-Golay fit that gives accelerations from the poses."
+    )
+    covariance: Literal["sandwich", "jacobian"] = Field(
+        "sandwich", description="Parameter covariance: 'sandwich' (Newey-West over each drive's residuals as they are: "
+        "correlated in time, model error included) or 'jacobian' (s^2 (J^T J)^-1: independent residuals as modelled)."
+    )
+    hac_lags: Annotated[int, Field(ge=0, le=1000)] = Field(
+        0, description="Newey-West bandwidth of the sandwich covariance, points (0: the longer of the "
+        "Savitzky-Golay window and three rope time constants c/k)."
     )
     warn_std: Positive = Field(0.005, description="Warn when a parameter's standard deviation exceeds this, m.")
     max_points: Annotated[int, Field(ge=10)] = Field(

@@ -67,6 +67,17 @@ class RigLogging(Section):
     rerun: bool = Field(True, description="Write drive.rrd, a Rerun recording with the layout of `cdpr-ti evaluate`.")
 
 
+class RigSession(Section):
+    """A session of several drives in one connection (`cdpr-ti reconstruct --rig / --twin`): between two drives
+    the ropes retrace the last drive's rope commands back to its start."""
+
+    retrace_speed: Positive = Field(
+        0.0005, description="Largest rope-length change per period while retracing, m (slow: the damping tension "
+        "c dL/dt, 1000 N s/m x 20 mm/s = 20 N, must not slacken a rope on the way back)."
+    )
+    settle: NonNegative = Field(1.0, description="Hold at the start point after a retrace (the platform comes to rest), s.")
+
+
 class TwinFault(Section):
     """One fault the twin injects, ``after`` control periods of driving (ticks with the winches in closed loop)."""
 
@@ -126,6 +137,7 @@ class Rig(Section):
     loop: RigLoop = Field(default_factory=RigLoop)
     safety: RigSafety = Field(default_factory=RigSafety)
     logging: RigLogging = Field(default_factory=RigLogging)
+    session: RigSession = Field(default_factory=RigSession)
     twin: Twin = Field(default_factory=Twin)
 
     # The winch boards and ropes are lists of tables. They are written as tables keyed by index

@@ -396,6 +396,10 @@ class Evaluation(Section):
     rotate_deg: float = Field(
         0.0, description="Section 5: also drive robots whose anchors are rotated by this angle about z, through the rotated frame, deg."
     )
+    rotate_without_transform: bool = Field(
+        False, description="Section 5: also drive those rotated robots without the coordinate transform (the agent sees "
+        "the world frame and heads for its own target), to show what the transform buys."
+    )
     coverage_cell: Positive = Field(0.1, description="Edge of the x-y cells counted by the coverage metric, m.")
     recorded_robots: Annotated[int, Field(ge=0)] = Field(
         20, description="Robots per driver with their own subtree in the Rerun recording (ropes, platform, tension and "

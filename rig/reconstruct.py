@@ -1,0 +1,181 @@
+"""The reconstruction loop on one rig (or its digital twin), in one connection: the agents drive it in turn from
+Pos0, each drive retraced back to Pos0 before the next; the robot is identified from the agents' drives; the planner
+then drives it to goal poses with the identified geometry, each goal drive retraced back too.
+
+One connection, one tare and one home for the whole session, so the rope commands of every drive share one zero
+(the identification's rope offsets are common to all drives). A retrace replays the drive's rope commands backwards,
+slowly (``rig.session.retrace_speed`` per period: on the way out the damping tension held some ropes up that would
+slacken if the way back were as fast), with the compensator keeping every rope at its set point, then holds
+``rig.session.settle`` s so the platform comes to rest, as every drive assumes at its start. The next drive goes on
+from those rope commands (the compensator's additions included). Any fault ends the session in a controlled stop;
+what was driven until then is kept and identified.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cdpr_ti.apps.drive_quality import drive_config
+from cdpr_ti.apps.identify import Identified, identify_robot, mechanism_toml
+from cdpr_ti.apps.planner import PlannedController, plan_to_goals
+from cdpr_ti.atomic import atomic_write_text
+from cdpr_ti.config import Config, make_config
+from rig.drive import Outcome, RigSession, drive_settings
+from rig.log import RunLog
+
+SESSION, RESULT, ROBOT = "session", "reconstruct.json", "robot.toml"
+
+
+class ScheduledActions:
+    """A policy that plays fixed normalized actions (T, n), one per call (the loop calls once per period)."""
+
+    def __init__(self, actions: np.ndarray):
+        self.actions = np.asarray(actions, dtype=float)
+        self.k = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        action = self.actions[self.k] if self.k < len(self.actions) else np.zeros(self.actions.shape[1])
+        self.k += 1
+        return action[None]
+
+
+def retrace_actions(commands: np.ndarray, bound: float, speed: float, settle_steps: int) -> np.ndarray:
+    """(T, n) actions normalized by ``bound`` that take the ropes from ``commands[-1]`` back through every earlier
+    rope command (M, n) m to ``commands[0]``, no rope moving more than ``speed`` <= bound m in a period, then
+    ``settle_steps`` of holding."""
+    path = np.asarray(commands, dtype=float)[::-1]
+    speed = min(speed, bound)
+    steps = []
+    for here, there in zip(path[:-1], path[1:]):
+        parts = max(1, math.ceil(np.abs(there - here).max() / speed - 1e-9))
+        steps += [(there - here) / (parts * bound)] * parts
+    steps += [np.zeros(path.shape[1])] * settle_steps
+    return np.asarray(steps)
+
+
+def spread_goals(goals: np.ndarray, count: int, origin: np.ndarray) -> np.ndarray:
+    """``count`` of ``goals`` (G, 3) spread out: first the farthest from ``origin``, then each the farthest from
+    those already chosen (farthest-point order)."""
+    goals = np.asarray(goals, dtype=float)
+    chosen = [int(np.argmax(np.linalg.norm(goals - origin, axis=1)))]
+    while len(chosen) < min(count, len(goals)):
+        gap = np.min(np.linalg.norm(goals[:, None] - goals[chosen][None], axis=-1), axis=1)
+        chosen.append(int(np.argmax(gap)))
+    return goals[chosen]
+
+
+@dataclass
+class SessionDrive:
+    """One drive of the session: kind 'agent' | 'retrace' | 'planner', its label and outcome (run folder inside)."""
+
+    kind: str
+    label: str
+    outcome: Outcome
+
+
+@dataclass
+class RigReconstruction:
+    """What a session did: its drives, the identified robot (None if no agent drive had valid points), one row per
+    goal of the hand-over, and why the session ended early (None: it ran through)."""
+
+    drives: list[SessionDrive] = field(default_factory=list)
+    identified: Identified | None = None
+    hand_over: list[dict] = field(default_factory=list)
+    stopped: str | None = None
+
+
+def reconstruct_rig(cfg: Config, agents: list[tuple[str, object]], goals: np.ndarray, folder: str | Path,
+                    true_anchors: np.ndarray | None = None, on_drive: Callable[[str, int], None] | None = None,
+                    on_period: Callable[[dict], None] | None = None) -> RigReconstruction:
+    """Drive the rig of ``cfg`` (its devices' ports set) with each (label, Agent) of ``agents``, identify it, hand it
+    over to the planner toward each goal position (G, 3); every drive in its own folder under ``folder``, the result
+    in folder/reconstruct.json and the identified mechanism in folder/robot.toml. ``true_anchors`` (n, 3), known only
+    for a twin, enter the report's errors, never the identification. ``on_drive(label, steps)`` is called before each
+    drive, ``on_period(record)`` after each period."""
+    folder = Path(folder)
+    out = RigReconstruction()
+    session_log = RunLog(folder / SESSION, cfg)
+    try:
+        with RigSession(cfg, session_log) as session:
+            def run(kind: str, label: str, settings: Config, policy, steps: int | None, compensate: bool | None):
+                name = f"{len(out.drives) + 1:02d}_{kind}_{label}".replace("/", "_")
+                total = steps or settings.rig.loop.steps or settings.environment.max_steps
+                if on_drive:
+                    on_drive(f"{kind} {label}", total)
+                outcome = session.drive(settings, policy, label, RunLog(folder / name, settings), steps,
+                                        compensate=compensate, on_period=on_period)
+                out.drives.append(SessionDrive(kind, label, outcome))
+                fault = outcome.result.fault
+                if fault is not None:
+                    out.stopped = f"{kind} drive {label!r} stopped at period {fault.period}: {fault.reason}"
+                return outcome
+
+            def retrace(settings: Config, outcome: Outcome, label: str) -> bool:
+                ropes = outcome.result.drives.rope_commands[0]
+                path = np.concatenate([ropes[~np.isnan(ropes).any(axis=1)], session.driver.sent[None]])
+                rs = cfg.rig.session
+                actions = retrace_actions(path, settings.environment.action_bound, rs.retrace_speed,
+                                          round(rs.settle / settings.environment.control_period))
+                run("retrace", label, settings, ScheduledActions(actions), len(actions), compensate=True)
+                return out.stopped is None
+
+            for label, agent in agents:
+                settings = drive_settings(cfg, agent)
+                outcome = run("agent", label, settings, agent, None, None)
+                if out.stopped or not retrace(settings, outcome, label):
+                    break
+            agent_drives = [d.outcome.result.drives for d in out.drives if d.kind == "agent"]
+            if any(int(d.valid_steps[0]) > 0 for d in agent_drives):
+                out.identified = identify_robot(cfg, agent_drives)
+                atomic_write_text(folder / ROBOT, mechanism_toml(cfg, out.identified, f"rig session {folder}"))
+            if out.identified is not None and out.stopped is None:
+                _hand_over(cfg, out, goals, run, retrace)
+    finally:
+        session_log.close()
+    atomic_write_text(folder / RESULT, json.dumps(result_summary(out, true_anchors), indent=2, default=float))
+    return out
+
+
+def _hand_over(cfg: Config, out: RigReconstruction, goals: np.ndarray, run, retrace) -> None:
+    """The planner with the identified anchors toward each goal, compensator on (as in simulation)."""
+    plan_cfg = cfg.identification.planner
+    settings = drive_config(make_config(cfg, overrides={"environment.episode_duration": plan_cfg.duration}), True)
+    plan = plan_to_goals(settings, out.identified.anchors[None], np.asarray(goals, dtype=float))
+    actions = PlannedController(settings, plan.commands).actions
+    for g, goal in enumerate(np.asarray(goals, dtype=float)):
+        label = "goal " + ",".join(f"{v:+.2f}" for v in goal)
+        goal_settings = make_config(settings, overrides={"environment.target": goal.tolist()})
+        outcome = run("planner", label, goal_settings, ScheduledActions(actions[g]), len(actions[g]), True)
+        d = outcome.result.drives
+        steps = int(d.valid_steps[0])
+        final = d.positions[0, steps]
+        out.hand_over.append({
+            "goal": goal.tolist(), "planned_reach": float(plan.reach[g]), "valid_fraction": steps / d.max_steps,
+            "complete": steps == d.max_steps, "final_error_mm": float(np.linalg.norm(final - goal) * 1e3),
+            "tracking_mm": float(np.linalg.norm(d.positions[0, : steps + 1] - plan.poses[g, : steps + 1, :3],
+                                                axis=-1).mean() * 1e3),
+            "reached": bool(steps == d.max_steps and np.linalg.norm(final - goal) <= plan_cfg.reach_tolerance),
+        })
+        if out.stopped or not retrace(goal_settings, outcome, label):
+            return
+
+
+def result_summary(out: RigReconstruction, true_anchors: np.ndarray | None = None) -> dict:
+    """The session as JSON-able numbers: drives (kind, label, folder, points, stop), identification (anchors, stds,
+    residuals, warnings; errors when ``true_anchors`` (n, 3) are known), hand-over rows, why it stopped."""
+    drives = [{"kind": d.kind, "label": d.label, "folder": str(d.outcome.folder), "points": d.outcome.summary["points"],
+               "steps": d.outcome.summary["steps"], "stop": d.outcome.summary["stop"]} for d in out.drives]
+    ident = None
+    if out.identified is not None:
+        r = out.identified
+        ident = {"anchors": r.anchors.tolist(), "anchor_std": r.anchor_std.tolist(), "points": r.points,
+                 "kinematic_rms_mm": r.kinematic_rms * 1e3, "residual_sigma": r.residual_sigma, "warnings": r.warnings}
+        if true_anchors is not None:
+            ident["anchor_error_mm"] = (np.linalg.norm(r.anchors - true_anchors, axis=1) * 1e3).tolist()
+    return {"drives": drives, "identification": ident, "hand_over": out.hand_over, "stopped": out.stopped}
