@@ -227,6 +227,7 @@ def reconstruct(
     drivers = ", ".join(m["label"] for m, _ in sets)
     _print_stats(result["identification"], f"Identification of {robots} robots from drives by {escape(drivers)} "
                  f"(noise {noise.pose_mm:g} mm / {noise.angle_deg:g} deg / {noise.tension:g} N)")
+    _print_stats(result["refined"], "... and again with the identified model's hand-over drives added (refined)")
     plan = cfg.identification.planner
     t = Table(title=f"Hand-over: planner to {len(result['goals'])} goals in Pos0 +- {plan.goal_extent} m, "
               f"{plan.duration:g} s drives", title_justify="left")
@@ -239,7 +240,7 @@ def reconstruct(
     out.print(f"reached: the drive ends valid within {plan.reach_tolerance * 1e3:g} mm of the goal; workspace: reached "
               "fraction x volume of the goal box.")
     if json_path:
-        data = {"robots": robots, "drivers": drivers, "identification": result["identification"],
+        data = {"robots": robots, "drivers": drivers, "identification": result["identification"], "refined": result["refined"],
                 "hand_over": result["hand_over"], "goals": np.asarray(result["goals"]).tolist()}
         atomic_write_bytes(json_path, json.dumps(data, indent=2).encode())
         out.print(f"wrote {escape(str(json_path))}")
@@ -252,13 +253,13 @@ def _reconstruct_on_rig(cfg, runs: list[Path], twin: bool, goal_count: int, out_
     import signal
     import time
 
-    from cdpr_ti.apps.planner import goal_grid
+    from cdpr_ti.apps.planner import goal_grid, spread_goals
     from cdpr_ti.atomic import atomic_write_bytes
     from cdpr_ti.config import load_config, make_config, to_toml
     from cli.rig import _device_failure
     from rig.drive import unset_ports
     from rig.errors import RigError
-    from rig.reconstruct import reconstruct_rig, result_summary, spread_goals
+    from rig.reconstruct import reconstruct_rig, result_summary
     from rig.twin import spawn_twin
 
     check_output_path("--json", json_path)
@@ -306,8 +307,12 @@ def _reconstruct_on_rig(cfg, runs: list[Path], twin: bool, goal_count: int, out_
         t.add_row(escape(f"{d.kind} {d.label}"), str(d.outcome.summary["points"]), str(d.outcome.summary["steps"] + 1),
                   "complete" if stop is None else escape(f"{stop['kind']}: {stop['reason']}"))
     out.print(t)
-    if result.identified is not None:
-        _print_result(result.identified, [], "Identified from the agents' drives")
+    for res, title in ((result.identified, "Identified from the agents' drives"),
+                       (result.refined, "Identified from the agents' and the planner's drives (robot.toml)")):
+        if res is not None:
+            if truth is not None:
+                res.true_anchors = truth  # for the table's error column only
+            _print_result(res, [], title)
     if result.hand_over:
         h = Table(title="Hand-over: the planner with the identified geometry", title_justify="left")
         for col in ("goal m", "planned", "valid", "final error mm", "tracking mm", "reached"):

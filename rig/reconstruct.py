@@ -1,6 +1,7 @@
 """The reconstruction loop on one rig (or its digital twin), in one connection: the agents drive it in turn from
 Pos0, each drive retraced back to Pos0 before the next; the robot is identified from the agents' drives; the planner
-then drives it to goal poses with the identified geometry, each goal drive retraced back too.
+then drives it to goal poses with the identified geometry, each goal drive retraced back too, and the robot is
+identified once more from all the drives (the agents keep the rod tip nearly still, the planner does not).
 
 One connection, one tare and one home for the whole session, so the rope commands of every drive share one zero
 (the identification's rope offsets are common to all drives). A retrace replays the drive's rope commands backwards,
@@ -59,17 +60,6 @@ def retrace_actions(commands: np.ndarray, bound: float, speed: float, settle_ste
     return np.asarray(steps)
 
 
-def spread_goals(goals: np.ndarray, count: int, origin: np.ndarray) -> np.ndarray:
-    """``count`` of ``goals`` (G, 3) spread out: first the farthest from ``origin``, then each the farthest from
-    those already chosen (farthest-point order)."""
-    goals = np.asarray(goals, dtype=float)
-    chosen = [int(np.argmax(np.linalg.norm(goals - origin, axis=1)))]
-    while len(chosen) < min(count, len(goals)):
-        gap = np.min(np.linalg.norm(goals[:, None] - goals[chosen][None], axis=-1), axis=1)
-        chosen.append(int(np.argmax(gap)))
-    return goals[chosen]
-
-
 @dataclass
 class SessionDrive:
     """One drive of the session: kind 'agent' | 'retrace' | 'planner', its label and outcome (run folder inside)."""
@@ -81,11 +71,13 @@ class SessionDrive:
 
 @dataclass
 class RigReconstruction:
-    """What a session did: its drives, the identified robot (None if no agent drive had valid points), one row per
-    goal of the hand-over, and why the session ended early (None: it ran through)."""
+    """What a session did: its drives, the robot identified from the agents' drives (None if none had valid points)
+    and refined with the hand-over's drives as well (None without any), one row per goal of the hand-over, and why
+    the session ended early (None: it ran through)."""
 
     drives: list[SessionDrive] = field(default_factory=list)
     identified: Identified | None = None
+    refined: Identified | None = None
     hand_over: list[dict] = field(default_factory=list)
     stopped: str | None = None
 
@@ -136,6 +128,13 @@ def reconstruct_rig(cfg: Config, agents: list[tuple[str, object]], goals: np.nda
                 atomic_write_text(folder / ROBOT, mechanism_toml(cfg, out.identified, f"rig session {folder}"))
             if out.identified is not None and out.stopped is None:
                 _hand_over(cfg, out, goals, run, retrace)
+                # The agents pivot the platform about the rod tip, which leaves the upper anchors poorly observed;
+                # the planner's drives move every attachment, so all the drives together identify them.
+                planned = [d.outcome.result.drives for d in out.drives if d.kind == "planner"]
+                if any(int(d.valid_steps[0]) > 0 for d in planned):
+                    out.refined = identify_robot(cfg, agent_drives + planned, initial_anchors=out.identified.anchors)
+                    atomic_write_text(folder / ROBOT, mechanism_toml(
+                        cfg, out.refined, f"rig session {folder}, the agents' and the planner's drives"))
     finally:
         session_log.close()
     atomic_write_text(folder / RESULT, json.dumps(result_summary(out, true_anchors), indent=2, default=float))
@@ -171,11 +170,14 @@ def result_summary(out: RigReconstruction, true_anchors: np.ndarray | None = Non
     residuals, warnings; errors when ``true_anchors`` (n, 3) are known), hand-over rows, why it stopped."""
     drives = [{"kind": d.kind, "label": d.label, "folder": str(d.outcome.folder), "points": d.outcome.summary["points"],
                "steps": d.outcome.summary["steps"], "stop": d.outcome.summary["stop"]} for d in out.drives]
-    ident = None
-    if out.identified is not None:
-        r = out.identified
-        ident = {"anchors": r.anchors.tolist(), "anchor_std": r.anchor_std.tolist(), "points": r.points,
-                 "kinematic_rms_mm": r.kinematic_rms * 1e3, "residual_sigma": r.residual_sigma, "warnings": r.warnings}
+    def described(r: Identified | None) -> dict | None:
+        if r is None:
+            return None
+        d = {"anchors": r.anchors.tolist(), "anchor_std": r.anchor_std.tolist(), "points": r.points,
+             "kinematic_rms_mm": r.kinematic_rms * 1e3, "residual_sigma": r.residual_sigma, "warnings": r.warnings}
         if true_anchors is not None:
-            ident["anchor_error_mm"] = (np.linalg.norm(r.anchors - true_anchors, axis=1) * 1e3).tolist()
-    return {"drives": drives, "identification": ident, "hand_over": out.hand_over, "stopped": out.stopped}
+            d["anchor_error_mm"] = (np.linalg.norm(r.anchors - true_anchors, axis=1) * 1e3).tolist()
+        return d
+
+    return {"drives": drives, "identification": described(out.identified), "refined": described(out.refined),
+            "hand_over": out.hand_over, "stopped": out.stopped}

@@ -5,11 +5,14 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import linprog
+from scipy.signal import savgol_coeffs
 from typer.testing import CliRunner
 
 from cdpr_ti.apps.drive_quality import Drives
 from cdpr_ti.apps.identify import (
     Segment,
+    acceleration_kernel,
+    angular_motion,
     elongation,
     error_stats,
     identify_robot,
@@ -102,6 +105,63 @@ def test_elongation_matches_the_rope_ode_solved_independently():
     np.testing.assert_allclose(elongation(cfg, seg, k)[:, 0], ref.y[0], atol=1e-9)
 
 
+@pytest.mark.parametrize("damping_rate", ["geometric", "elongation"])
+@pytest.mark.parametrize("profile", ["ramp", "hold"])
+def test_elongation_follows_the_rope_law_of_every_reading(damping_rate, profile):
+    """A smooth rope length L(t) from rest, rope commands moving at constant speed within each step (ramp) or
+    jumping at its start (hold), tensions sampled from f = k (L - rest + d) + c (dL/dt + tr dd/dt): the integrated
+    elongation is L - rest + d at the samples (the tensions jump with the winch speed under 'elongation')."""
+    cfg = load_config(preset="paper", overrides={"simulation.damping_rate": damping_rate,
+                                                 "simulation.length_profile": profile})
+    Ts, k, c = cfg.environment.control_period, cfg.mechanism.rope_stiffness, cfg.mechanism.rope_damping
+    rng = np.random.default_rng(2)
+    t = np.arange(80) * Ts
+    omega = np.array([0.3, 0.5])
+    L = 1.5 + 0.05 * (1 - np.cos(omega * t[:, None]))  # (80, 2), at rest at t = 0
+    L_rate = 0.05 * omega * np.sin(omega * t[:, None])
+    d = np.vstack([np.zeros((1, 2)), np.cumsum(rng.uniform(-0.002, 0.002, (79, 2)), axis=0)])
+    winch = np.vstack([np.zeros((1, 2)), np.diff(d, axis=0) / Ts]) if profile == "ramp" else np.zeros_like(d)
+    rest = 1.49
+    e = L - rest + d
+    f = k * e + c * (L_rate + (damping_rate == "elongation") * winch)
+    seg = Segment(np.zeros((80, 6)), f, d, np.zeros((80, 6)), np.ones(80, bool))
+    np.testing.assert_allclose(elongation(cfg, seg, k), e, atol=1e-6)
+
+
+def test_acceleration_kernel_matches_the_savitzky_golay_acceleration_of_a_driven_mass():
+    """m x'' = F with F linear between samples, x integrated exactly: m (Savitzky-Golay second derivative of x)
+    equals the kernel-weighted forces at the window's centre."""
+    window, Ts, m = 11, 0.025, 6.0
+    rng = np.random.default_rng(3)
+    F = rng.normal(0.0, 20.0, 40)
+    x, v = np.zeros(40), np.zeros(40)
+    for j in range(39):  # exact for a force linear over the step
+        x[j + 1] = x[j] + Ts * v[j] + Ts**2 * (2 * F[j] + F[j + 1]) / (6 * m)
+        v[j + 1] = v[j] + Ts * (F[j] + F[j + 1]) / (2 * m)
+    c = savgol_coeffs(window, 2, deriv=2, delta=Ts, use="dot")
+    kernel = acceleration_kernel(window, Ts)
+    for centre in (5, 17, 34):
+        sl = slice(centre - 5, centre + 6)
+        assert m * (c @ x[sl]) == pytest.approx(kernel @ F[sl], abs=1e-9)
+    assert kernel.sum() == pytest.approx(1.0)
+
+
+def test_angular_motion_matches_the_derivatives_of_the_rotation():
+    """Angular velocity and acceleration (world frame) from Euler angles and their rates vs numerical derivatives
+    of R(t) written independently (rot_zyx): [w]_x = dR/dt R^T."""
+    t = np.linspace(0.0, 1.0, 2001)
+    dt = t[1] - t[0]
+    angles = np.stack([0.3 * np.sin(2 * t), 0.2 * np.cos(3 * t), 0.5 * t**2], 1)
+    rates = np.stack([0.6 * np.cos(2 * t), -0.6 * np.sin(3 * t), t], 1)
+    accels = np.stack([-1.2 * np.sin(2 * t), -1.8 * np.cos(3 * t), np.ones_like(t)], 1)
+    w, w_dot = angular_motion(angles, rates, accels)
+    R = np.stack([rot_zyx(*a) for a in angles])
+    skew = np.gradient(R, dt, axis=0) @ np.swapaxes(R, -1, -2)
+    reference = np.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], 1)
+    np.testing.assert_allclose(w[2:-2], reference[2:-2], atol=1e-5)
+    np.testing.assert_allclose(w_dot[2:-2], np.gradient(reference, dt, axis=0)[2:-2], atol=1e-4)
+
+
 def test_recovers_anchors_exactly_from_noise_free_data():
     anchors = robot(0)
     cfg = make_config(CFG, overrides=QUIET)
@@ -148,11 +208,8 @@ def test_identified_mechanism_toml_loads_back(tmp_path):
     assert loaded.mechanism.attachments == MECH.attachments
 
 
-@pytest.mark.slow
-def test_reported_stds_cover_the_actual_errors_over_many_robots():
-    """Coverage: |error| < 2 std for close to 95% of the anchor coordinates of 30 robots with noisy data."""
-    noise = Noise(pose_mm=1.0, angle_deg=0.1, tension=0.5)
-    cfg = make_config(CFG, overrides={"identification.loss": "linear"})
+def coverage_over_robots(cfg, noisy, count=30):
+    """error_stats of ``count`` robots identified from the forward model's drives with ``noisy(drive, seed)``."""
     results = []
     for seed in range(100):
         anchors = robot(100 + seed)
@@ -160,13 +217,48 @@ def test_reported_stds_cover_the_actual_errors_over_many_robots():
             clean = forward_drives(anchors, seed=seed, points=60)
         except ValueError:  # a robot that cannot hold some pose of the drives
             continue
-        drives = [add_noise(d, noise, seed=1000 * seed + j) for j, d in enumerate(clean)]
-        results.append(identify_robot(cfg, drives, anchors))
-        if len(results) == 30:
+        results.append(identify_robot(cfg, [noisy(d, 1000 * seed + j) for j, d in enumerate(clean)], anchors))
+        if len(results) == count:
             break
-    assert len(results) == 30
-    stats = error_stats(results)
+    assert len(results) == count
+    return error_stats(results)
+
+
+@pytest.mark.slow
+def test_reported_stds_cover_the_actual_errors_over_many_robots():
+    """Coverage: |error| < 2 std for close to 95% of the anchor coordinates of 30 robots with noisy data."""
+    noise = Noise(pose_mm=1.0, angle_deg=0.1, tension=0.5)
+    cfg = make_config(CFG, overrides={"identification.loss": "linear"})
+    stats = coverage_over_robots(cfg, lambda d, seed: add_noise(d, noise, seed=seed))
     assert 0.88 < stats["coverage_2std"] < 0.99, stats
+
+
+@pytest.mark.slow
+def test_sandwich_stds_cover_errors_of_noise_correlated_in_time_where_independent_ones_do_not():
+    """Load-cell noise correlated from sample to sample (AR(1), 0.6, like a filtered load cell): the sandwich
+    covariance takes the residuals as they are and still covers ~95 %; s^2 (J^T J)^-1, which assumes them
+    independent, falls far short."""
+    sigma, rho = 0.5, 0.6
+
+    def noisy(d, seed):
+        rng = np.random.default_rng(seed)
+        white = rng.normal(0.0, sigma * np.sqrt(1 - rho**2), d.tensions.shape)
+        white[:, 0] *= 1 / np.sqrt(1 - rho**2)  # stationary from the first sample
+        tensions = np.array(d.tensions)
+        noise = np.zeros(d.tensions.shape[::2])
+        for t in range(d.tensions.shape[1]):
+            noise = rho * noise + white[:, t]
+            tensions[:, t] += noise
+        poses = add_noise(d, Noise(pose_mm=0.2, angle_deg=0.02, tension=0.0), seed=seed).poses
+        return Drives(poses, tensions, d.rope_commands, d.valid, d.anchors)
+
+    over = {"identification.loss": "linear", "identification.noise.pose_mm": 0.2,
+            "identification.noise.angle_deg": 0.02, "identification.noise.tension": sigma}
+    sandwich = coverage_over_robots(make_config(CFG, overrides=over), noisy)
+    jacobian = make_config(CFG, overrides={**over, "identification.covariance": "jacobian"})
+    independent = coverage_over_robots(jacobian, noisy)
+    assert 0.88 < sandwich["coverage_2std"] < 0.99, sandwich
+    assert independent["coverage_2std"] < 0.8, independent
 
 
 @pytest.mark.slow

@@ -10,6 +10,7 @@ from cdpr_ti.apps.planner import (
     goal_poses,
     plan_to_goals,
     speed_limits,
+    spread_goals,
     velocity_profile,
 )
 from cdpr_ti.config import load_config, make_config
@@ -110,5 +111,12 @@ def test_cli_reconstruct_runs_the_whole_loop_on_one_robot(tmp_path):
                                 env={"COLUMNS": "200"})
     assert result.exit_code == 0, result.stdout
     data = json.loads((tmp_path / "r.json").read_text())
-    assert set(data["hand_over"]) == {"identified", "true", "nominal"}
-    assert data["identification"]["robots"] == 1
+    assert set(data["hand_over"]) == {"identified", "true", "nominal", "refined"}
+    assert data["identification"]["robots"] == 1 and data["refined"]["robots"] == 1
+
+
+def test_spread_goals_starts_far_and_keeps_apart():
+    grid = np.stack(np.meshgrid(*[np.linspace(-1, 1, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    chosen = spread_goals(grid, 2, np.zeros(3))
+    assert np.linalg.norm(chosen[0]) == pytest.approx(np.sqrt(3))  # a corner first
+    np.testing.assert_allclose(chosen[1], -chosen[0])  # then the opposite corner

@@ -16,7 +16,7 @@ from cdpr_ti.config import load_config, make_config, to_toml
 from cdpr_ti.envs.observation import ObservationBuilder
 from cdpr_ti.sim.geometry import rope_lengths
 from rig.log import TRAJECTORY
-from rig.reconstruct import ScheduledActions, retrace_actions, spread_goals
+from rig.reconstruct import ScheduledActions, retrace_actions
 
 PAPER = load_config(preset="paper")
 
@@ -40,13 +40,6 @@ def test_scheduled_actions_play_in_order_then_hold():
     policy = ScheduledActions(np.arange(6.0).reshape(3, 2))
     played = [policy.act(None)[0].tolist() for _ in range(4)]
     assert played == [[0, 1], [2, 3], [4, 5], [0, 0]]
-
-
-def test_spread_goals_starts_far_and_keeps_apart():
-    grid = np.stack(np.meshgrid(*[np.linspace(-1, 1, 3)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    chosen = spread_goals(grid, 2, np.zeros(3))
-    assert np.linalg.norm(chosen[0]) == pytest.approx(np.sqrt(3))  # a corner first
-    np.testing.assert_allclose(chosen[1], -chosen[0])  # then the opposite corner
 
 
 def _run_dir(folder, cfg, target, twist):
@@ -125,8 +118,12 @@ def test_cli_reconstruct_against_the_twin_drives_identifies_and_hands_over(tmp_p
     errors = np.asarray(report["identification"]["anchor_error_mm"])
     nominal = np.linalg.norm(np.asarray(PAPER.mechanism.anchors) - truth, axis=1) * 1e3
     assert np.median(errors) < 0.3 * np.median(nominal), (errors, nominal)
+    # robot.toml holds the robot identified again from all the drives, the planner's included.
+    refined = np.asarray(report["refined"]["anchor_error_mm"])
+    assert report["refined"]["points"] > report["identification"]["points"]
+    assert np.median(refined) < 0.3 * np.median(nominal), (refined, nominal)
     robot = load_config(path=session / "robot.toml")
-    np.testing.assert_allclose(robot.mechanism.anchors, report["identification"]["anchors"])
+    np.testing.assert_allclose(robot.mechanism.anchors, report["refined"]["anchors"])
     # The planner with them drives the twin along both plans (kept 25 N inside the limits), every point valid.
     assert len(report["hand_over"]) == 2
     for row in report["hand_over"]:
@@ -154,5 +151,5 @@ def test_a_fault_mid_session_stops_it_keeps_the_drives_and_identifies_from_them(
     assert stop["kind"] == "limit" and "rope 3" in stop["reason"], stop
     _, [(_, drive)] = load_trajectories(session / report["drives"][2]["folder"].split("/")[-1] / TRAJECTORY)
     assert int(drive.valid_steps[0]) == stop["period"] - 1 and drive.valid[0, : stop["period"]].all()
-    assert report["identification"]["points"] > 161 and not report["hand_over"]
+    assert report["identification"]["points"] > 161 and not report["hand_over"] and report["refined"] is None
     assert (session / "robot.toml").exists()

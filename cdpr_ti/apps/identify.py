@@ -4,14 +4,15 @@ from its drives: the poses, tensions and rope commands of several drives from Po
 Two relations enter, each whitened by the measurement noise of :class:`cdpr_ti.config.identification.Noise`:
 
 - kinematic, per rope and point: ``||A_i - p - R b_i|| = rest_i - d_i + e_i``, the elongation e_i not measured
-  but integrated from the tension and the rope command through the rope law ``f = k e + c dL/dt`` with
-  ``dL/dt = de/dt - dd/dt`` (damping on the geometric rate), i.e. ``c de/dt + k e = f + c dd/dt`` from
-  ``e = f_0 / k`` at rest at Pos0 — a first-order low-pass of the load cells, so no pose differentiation;
-- force balance, per point: ``sum_i f_i (u_i, r_i x u_i) + (m g, 0) = (m a, I alpha)`` with the accelerations
-  from a Savitzky-Golay fit to the poses (quasi-static where the platform is still).
+  but integrated from the tension and the rope command through the rope law ``f = k e + c dL/dt`` (or on the
+  total rate, simulation.damping_rate), a first-order low-pass of the load cells from ``e = f_0 / k`` at rest at
+  Pos0, so no pose differentiation; rope samples near slack (where the law is clipped) are left out;
+- force balance (Newton-Euler about the centre of mass), per point: ``sum_i f_i (u_i, r_i x u_i) + (m g, 0) =
+  (m a, I w' + w x I w)`` with the accelerations from a Savitzky-Golay fit to the poses and the ropes' wrench
+  averaged by the kernel that fit implies (so that both sides see the same window).
 
-Only the valid points of each drive (before its first violation) enter. Standard deviations come from the
-whitened Jacobian at the solution, ``s^2 (J^T J)^-1`` with ``s^2`` the residual variance.
+Only the valid points of each drive (before its first violation) enter. Standard deviations: the Newey-West
+sandwich over the residuals of each drive (identification.covariance), or ``s^2 (J^T J)^-1``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.signal import savgol_coeffs, savgol_filter
+from scipy.signal import lfilter, savgol_coeffs, savgol_filter
 
 from cdpr_ti.apps.drive_quality import Drives
 from cdpr_ti.apps.measurement import rope_length_sigma
@@ -28,18 +29,22 @@ from cdpr_ti.config import Config
 from cdpr_ti.sim.geometry import euler_to_matrix
 
 UNOBSERVABLE = 1e-9  # singular values below this fraction of the largest leave their direction undetermined
+SLACK_LENGTH_STD = 1.0  # m: the rope-length std given to rope samples near slack, which leaves them out of the fit
+SLACK_WRENCH_STD = 1.0e4  # N, N m: likewise for force balances left out (a rope near slack in the window)
 
 
 @dataclass
 class Segment:
     """One drive of one robot, cut to its valid prefix (M points): poses (M, 6), tensions (M, n) N, rope commands
-    (M, n) m, accelerations (M, 6) (linear m/s^2, Euler-angle rad/s^2), used (M,) bool (points in the fit)."""
+    (M, n) m, accelerations (M, 6) (linear m/s^2 of the platform origin, angular rad/s^2 in the world frame), used
+    (M,) bool (points in the fit); angular_velocity (M, 3) rad/s, world frame (None: at rest)."""
 
     poses: np.ndarray
     tensions: np.ndarray
     rope_commands: np.ndarray
     accelerations: np.ndarray
     used: np.ndarray
+    angular_velocity: np.ndarray | None = None
 
 
 @dataclass
@@ -106,12 +111,13 @@ def _segments(cfg: Config, drives: list[Drives]) -> list[Segment]:
     for d in drives:
         m = int(d.valid_steps[0]) + 1  # start and valid points
         poses = np.asarray(d.poses[0, :m], dtype=float)
+        acc, omega = np.zeros_like(poses), np.zeros((m, 3))
         if m >= window:
             acc = savgol_filter(poses, window, 2, deriv=2, delta=Ts, axis=0, mode="interp")
-        else:
-            acc = np.zeros_like(poses)
+            rate = savgol_filter(poses[:, 3:], window, 2, deriv=1, delta=Ts, axis=0, mode="interp")
+            omega, acc[:, 3:] = angular_motion(poses[:, 3:], rate, acc[:, 3:])
         segs.append(Segment(poses, np.asarray(d.tensions[0, :m], float), np.asarray(d.rope_commands[0, :m], float),
-                            acc, np.ones(m, dtype=bool)))
+                            acc, np.ones(m, dtype=bool), omega))
     total = sum(len(s.poses) for s in segs)
     if total > ident.max_points:  # thin evenly, keeping every segment's integration intact
         keep = ident.max_points / total
@@ -122,28 +128,73 @@ def _segments(cfg: Config, drives: list[Drives]) -> list[Segment]:
     return segs
 
 
+def acceleration_kernel(window: int, Ts: float) -> np.ndarray:
+    """(window,) weights w with ``m a_SG = sum_j w_j F(t + j Ts)`` for the Savitzky-Golay second derivative a_SG
+    (quadratic, centred) of positions driven by ``m d2x/dt2 = F``, F linear between samples: the second-derivative
+    filter ``sum_j c_j x_j`` equals ``int K(s) F(s) ds / m`` with ``K(s) = sum_j c_j (t_j - s)_+``, a hat-like
+    kernel of unit integral, piecewise linear like F, so the integral is exact in the samples. The force balance
+    compares the accelerations with the wrenches averaged by it instead of the wrench at the point (the ropes'
+    tensions vibrate faster than any filter of the poses can follow)."""
+    c = savgol_coeffs(window, 2, deriv=2, delta=Ts, use="dot")
+    t = (np.arange(window) - window // 2) * Ts
+    K = np.maximum(t[None, :] - t[:, None], 0.0) @ c  # K at each sample time (0 at the window's ends)
+    return Ts / 6.0 * (4.0 * K + np.r_[0.0, K[:-1]] + np.r_[K[1:], 0.0])  # int K F, both linear between samples
+
+
+def angular_motion(euler: np.ndarray, rate: np.ndarray, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Angular velocity and acceleration (M, 3) each, rad/s and rad/s^2, world frame, from Z-Y-X Euler angles,
+    their rates and second derivatives (M, 3): ``[omega]_x = dR/dt R^T`` and its time derivative, by central
+    differences of the rotation matrix."""
+    h = 1e-6
+
+    def omega(angles, rates):
+        dR = sum((euler_to_matrix(angles + h * e) - euler_to_matrix(angles - h * e)) / (2 * h) * rates[:, j, None, None]
+                 for j, e in enumerate(np.eye(3)))
+        w = dR @ np.swapaxes(euler_to_matrix(angles), -1, -2)
+        return 0.5 * np.stack([w[:, 2, 1] - w[:, 1, 2], w[:, 0, 2] - w[:, 2, 0], w[:, 1, 0] - w[:, 0, 1]], axis=1)
+
+    w = omega(euler, rate)  # linear in the rates: the acceleration is omega's change along the motion plus omega(accel)
+    w_dot = (omega(euler + h * rate, rate) - omega(euler - h * rate, rate)) / (2 * h) + omega(euler, accel)
+    return w, w_dot
+
+
 def elongation(cfg: Config, seg: Segment, stiffness: float) -> np.ndarray:
     """(M, n) rope elongation e, m, integrated from the tensions and rope commands of one drive.
 
-    ``c de/dt + k e = f + c dd/dt`` (simulation.damping_rate 'geometric'; 'elongation': without the dd/dt term),
-    tensions linear and rope commands at constant speed within a control step (length_profile 'ramp'), exact for
-    that input; from rest at the first point (e_0 = f_0 / k). Without damping e = f / k.
+    The simulator's rope law ``f = k e + c (dL/dt + tr dd/dt)`` (tr 1 for simulation.damping_rate 'elongation', 0
+    for 'geometric') with ``e = L - rest + d`` is the first-order system ``c de/dt + k e = g + k d + c dd/dt`` in
+    ``g = f - k d - tr c dd/dt = k (L - rest) + c dL/dt``, which follows the platform's motion (continuous at the
+    samples) while the rope command d moves piecewise linearly (length_profile 'ramp'; 'hold': d, and with it e,
+    jumps to its new value at the step's start). Solved exactly for that d and g linear between its samples, from
+    rest at the first point (e_0 = f_0 / k). Without damping e = f / k.
     """
     c, Ts = cfg.mechanism.rope_damping, cfg.environment.control_period
     f, d = seg.tensions, seg.rope_commands
     if c <= 0:
         return f / stiffness
-    a = stiffness / c
+    k, M = stiffness, len(f)
+    a = k / c
     phi = np.exp(-a * Ts)
-    g = (1.0 - phi) / a  # response to a unit constant input over one step
-    g1 = g - (1.0 - phi) / (a * a * Ts) + phi / a  # to a unit ramp's end value
-    winch = np.diff(d, axis=0) / Ts if cfg.simulation.damping_rate == "geometric" else np.zeros((len(d) - 1, d.shape[1]))
-    u = f / c
-    e = np.empty_like(f)
-    e[0] = f[0] / stiffness
-    for j in range(len(f) - 1):
-        e[j + 1] = phi * e[j] + (g - g1) * u[j] + g1 * u[j + 1] + g * winch[j]
-    return e
+    g0 = (1.0 - phi) / a  # response to a unit constant input over one step
+    g1 = g0 - (1.0 - phi) / (a * a * Ts) + phi / a  # to a unit ramp's end value
+    ramp = cfg.simulation.length_profile == "ramp"
+    rate = np.diff(d, axis=0) / Ts if ramp else np.zeros((M - 1, d.shape[1]))
+    tr = 1.0 if cfg.simulation.damping_rate == "elongation" else 0.0
+    g = f - k * d - tr * c * np.vstack([np.zeros((1, d.shape[1])), rate])  # at rest before the first point
+    if ramp:
+        forcing = (k / c) * ((g0 - g1) * d[:-1] + g1 * d[1:]) + g0 * rate
+    else:  # the rope command's jump moves e at once, by as much
+        forcing = (k / c) * g0 * d[1:] + phi * np.diff(d, axis=0)
+    forcing += (1.0 / c) * ((g0 - g1) * g[:-1] + g1 * g[1:])
+    return lfilter([1.0], [1.0, -phi], np.vstack([f[:1] / k, forcing]), axis=0, zi=np.zeros((1, f.shape[1])))[0]
+
+
+def _within(flags: np.ndarray, after: int, before: int) -> np.ndarray:
+    """``flags`` (M, ...) bool spread along axis 0: True where a flag lies at most ``before`` points later or
+    fewer than ``after`` points earlier."""
+    count = np.cumsum(np.concatenate([flags, np.zeros((before,) + flags.shape[1:], bool)]), axis=0)
+    count[after + before:] -= count[: -(after + before)].copy()
+    return count[before:] > 0
 
 
 # -- model ----------------------------------------------------------------------------------------
@@ -162,8 +213,14 @@ class _Problem:
         self.k0 = mech.rope_stiffness
         self.poses = np.concatenate([s.poses[s.used] for s in segs])
         self.ropes = np.concatenate([s.rope_commands[s.used] for s in segs])
-        self.tension = np.concatenate([s.tensions[s.used] for s in segs])
+        self.all_poses = np.concatenate([s.poses for s in segs])
+        self.all_tension = np.concatenate([s.tensions for s in segs])
+        self._balance_windows(cfg, segs)
+        self.balance = np.einsum("tw,twn->tn", self.window_weight, self.all_tension[self.window_index])  # (N, n)
         self.acc = np.concatenate([s.accelerations[s.used] for s in segs])
+        self.omega = np.concatenate([(np.zeros((len(s.poses), 3)) if s.angular_velocity is None else s.angular_velocity)
+                                     [s.used] for s in segs])
+        self.segment = np.concatenate([np.full(int(s.used.sum()), j) for j, s in enumerate(segs)])  # (N,) drive of points
         self.rot = euler_to_matrix(self.poses[:, 3:])
         self.points = self.poses[:, None, :3] + np.einsum("tij,nj->tni", self.rot, self.b)  # (N, n, 3)
         self.use_force = ident.force_balance
@@ -180,6 +237,28 @@ class _Problem:
         self.prior_std = ident.prior_std
         self.robust = 1.0  # per data row: sqrt of the robust loss's IRLS weight (see set_robust)
 
+    def _balance_windows(self, cfg: Config, segs: list[Segment]) -> None:
+        """For each point of the fit, the points (N, window) into all points and weights (N, window) that average
+        the wrench over its Savitzky-Golay window (:func:`acceleration_kernel`); balance_row (N,): the points with
+        a window of their own (at a drive's ends the fit shares its neighbour's; drives shorter than the window:
+        quasi-static, the point alone)."""
+        window = cfg.identification.smoothing | 1
+        half, kernel = window // 2, acceleration_kernel(window, cfg.environment.control_period)
+        index, weight, inner, offset = [], [], [], 0
+        for seg in segs:
+            M, t = len(seg.poses), np.nonzero(seg.used)[0]
+            if M >= window:
+                index.append(offset + np.clip(t, half, M - 1 - half)[:, None] + np.arange(-half, half + 1))
+                weight.append(np.broadcast_to(kernel, (len(t), window)))
+                inner.append((t >= half) & (t <= M - 1 - half))
+            else:
+                index.append(offset + np.repeat(t[:, None], window, 1))
+                weight.append(np.broadcast_to(np.eye(window)[0], (len(t), window)))
+                inner.append(np.ones(len(t), dtype=bool))
+            offset += M
+        self.window_index, self.window_weight = np.concatenate(index), np.concatenate(weight)
+        self.balance_row = np.concatenate(inner)
+
     @property
     def size(self) -> int:
         return 4 * self.n + self.fit_k
@@ -192,6 +271,22 @@ class _Problem:
 
     def _elong(self, k: float) -> np.ndarray:
         return np.concatenate([elongation(self.cfg, s, k)[s.used] for s in self.segs])
+
+    def _near_slack(self, k: float) -> tuple[np.ndarray, np.ndarray]:
+        """Where the rope law does not hold: (N, n) rope samples from where a rope's integrated elongation falls
+        below identification.min_elongation (near slack the law is clipped, f = max(k e + c dL/dt, 0), and ropes
+        chatter between slack and taut within a step) for five time constants c / k after it (the low-pass memory
+        of the elongation); (N,) points whose Savitzky-Golay window holds such a sample (their averaged tensions
+        alias the chatter)."""
+        mech, Ts = self.cfg.mechanism, self.cfg.environment.control_period
+        memory = int(np.ceil(5 * mech.rope_damping / k / Ts)) + 1
+        half = (self.cfg.identification.smoothing | 1) // 2
+        ropes, points = [], []
+        for seg in self.segs:
+            low = elongation(self.cfg, seg, k) < self.cfg.identification.min_elongation
+            ropes.append(_within(low, memory, 0)[seg.used])
+            points.append(_within(low.any(axis=1), half + 1, half)[seg.used])
+        return np.concatenate(ropes), np.concatenate(points)
 
     def _geometry(self, anchors):
         seg = anchors[None] - self.points  # (N, n, 3) from platform point to anchor
@@ -213,29 +308,46 @@ class _Problem:
             minus = np.einsum("tij,nj->tni", euler_to_matrix(self.poses[:, 3:] - dp), self.b)
             jp[..., 3 + j] = -(u * (plus - minus) / (2 * h)).sum(-1)
         cov = np.einsum("tik,k,tjk->tij", jp, self.sig_pose**2, jp) + self.sig_len2 * np.eye(self.n)
+        slack_ropes, slack_points = self._near_slack(self.unpack(x)[2])
+        cov += np.einsum("tn,nm->tnm", np.where(slack_ropes, SLACK_LENGTH_STD**2, 0.0), np.eye(self.n))
         self.chol_kin = np.linalg.cholesky(cov)
         if self.use_force:
             W = self._structure(u)
-            cov_f = np.einsum("tik,tk,tjk->tij", W, np.broadcast_to(self.sig_f**2, self.tension.shape), W)
+            # One sample's tension noise, not the average's: neighbouring windows overlap, and what a fit over
+            # many of them sees is the noise's long-run variance, (sum of the kernel)^2 = 1 sample's.
+            cov_f = np.einsum("tik,tjk->tij", W, W) * self.sig_f**2
             # The pose noise moves the rope directions and lever arms: d(W f)/dpose by central differences.
             jw = np.zeros((len(self.poses), 6, 6))
             for j in range(6):
                 dp = np.zeros(6)
                 dp[j] = 1e-6
-                jw[:, :, j] = (self._rope_wrench(anchors, self.poses + dp) - self._rope_wrench(anchors, self.poses - dp)) / 2e-6
+                jw[:, :, j] = (self._rope_wrench(anchors, self.poses + dp, self.balance)
+                               - self._rope_wrench(anchors, self.poses - dp, self.balance)) / 2e-6
             cov_f += np.einsum("tik,k,tjk->tij", jw, self.sig_pose**2, jw)
             lin = (self.cfg.mechanism.mass * self.sig_acc[:3]) ** 2
             ang = (np.abs(self.inertia).max(axis=1) * self.sig_acc[3:]) ** 2
             cov_f += np.diag(np.r_[lin, ang] + self.force_floor**2)
+            left_out = slack_points | ~self.balance_row
+            cov_f += np.einsum("t,ij->tij", np.where(left_out, SLACK_WRENCH_STD**2, 0.0), np.eye(6))
             self.chol_force = np.linalg.cholesky(cov_f)
 
-    def _rope_wrench(self, anchors, poses):
-        """(N, 6) wrench of the measured tensions about the centre of mass at ``poses`` (N, 6), N and N m."""
+    def _rope_geometry(self, anchors, poses):
+        """At ``poses`` (M, 6): rope directions u (M, n, 3), lengths (M, n) and arms from the centre of mass to the
+        attachments (M, n, 3)."""
         rot = euler_to_matrix(poses[:, 3:])
-        arm = np.einsum("tij,nj->tni", rot, self.b - self.com)  # from the COM to each attachment
         seg = anchors[None] - poses[:, None, :3] - np.einsum("tij,nj->tni", rot, self.b)
-        u = seg / np.linalg.norm(seg, axis=-1, keepdims=True)
-        return np.concatenate([np.einsum("tn,tni->ti", self.tension, u), np.einsum("tn,tni->ti", self.tension, np.cross(arm, u))], 1)
+        length = np.linalg.norm(seg, axis=-1)
+        return seg / length[..., None], length, np.einsum("tij,nj->tni", rot, self.b - self.com)
+
+    def _rope_wrench(self, anchors, poses, tensions):
+        """(M, 6) wrench of ``tensions`` (M, n) about the centre of mass at ``poses`` (M, 6), N and N m."""
+        u, _, arm = self._rope_geometry(anchors, poses)
+        return np.concatenate([np.einsum("tn,tni->ti", tensions, u),
+                               np.einsum("tn,tni->ti", tensions, np.cross(arm, u))], 1)
+
+    def _averaged(self, per_point: np.ndarray) -> np.ndarray:
+        """(N, ...) the window average of a quantity given at all points (N_all, ...)."""
+        return np.einsum("tw,tw...->t...", self.window_weight, per_point[self.window_index])
 
     def _structure(self, u):
         r = self.points - self.poses[:, None, :3] - np.einsum("tij,j->ti", self.rot, self.com)[:, None]  # about the COM
@@ -244,14 +356,19 @@ class _Problem:
     def raw(self, x: np.ndarray):
         """Raw residuals: kinematic (N, n) m and force (N, 6) N (None without the force balance)."""
         anchors, rest, k = self.unpack(x)
-        u, length = self._geometry(anchors)
+        _, length = self._geometry(anchors)
         kin = length - rest[None] + self.ropes - self._elong(k)
         if not self.use_force:
             return kin, None
         mech = self.cfg.mechanism
-        wrench = np.einsum("tjn,tn->tj", self._structure(u), self.tension)
+        wrench = self._averaged(self._rope_wrench(anchors, self.all_poses, self.all_tension))
         wrench[:, :3] += mech.mass * (np.asarray(mech.gravity) - self.acc[:, :3])
-        wrench[:, 3:] -= np.einsum("tij,jk,tk->ti", self.rot, self.inertia, np.einsum("tji,tj->ti", self.rot, self.acc[:, 3:]))
+        inertia = np.einsum("tij,jk,tlk->til", self.rot, self.inertia, self.rot)  # world frame, about the COM
+        arm = np.einsum("tij,j->ti", self.rot, self.com)
+        com_acc = self.acc[:, :3] + np.cross(self.acc[:, 3:], arm) + np.cross(self.omega, np.cross(self.omega, arm))
+        wrench[:, :3] -= mech.mass * (com_acc - self.acc[:, :3])
+        momentum = np.einsum("tij,tj->ti", inertia, self.omega)
+        wrench[:, 3:] -= np.einsum("tij,tj->ti", inertia, self.acc[:, 3:]) + np.cross(self.omega, momentum)
         return kin, wrench
 
     def whitened(self, x: np.ndarray) -> np.ndarray:
@@ -294,13 +411,14 @@ class _Problem:
             jk[:, :, 4 * n] = -(self._elong(self.k0 * (x[4 * n] + h)) - self._elong(self.k0 * (x[4 * n] - h))) / (2 * h)
         blocks = [np.linalg.solve(self.chol_kin, jk).reshape(N * n, self.size)]
         if self.use_force:
-            r = self.points - self.poses[:, None, :3] - np.einsum("tij,j->ti", self.rot, self.com)[:, None]
+            u, length, r = self._rope_geometry(anchors, self.all_poses)  # at all points: windows reach past the fit's
             proj = (np.eye(3)[None, None] - u[..., :, None] * u[..., None, :]) / length[..., None, None]  # du/dA
-            du = self.tension[..., None, None] * proj  # (N, n, 3, 3)
-            jf = np.zeros((N, 6, self.size))
+            du = self.all_tension[..., None, None] * proj  # (N_all, n, 3, 3)
+            jf = np.zeros((len(self.all_poses), 6, self.size))
             for i in range(n):
                 jf[:, :3, 3 * i: 3 * i + 3] = du[:, i]
                 jf[:, 3:, 3 * i: 3 * i + 3] = np.cross(r[:, i, :, None], du[:, i], axis=1)
+            jf = self._averaged(jf)
             blocks.append(np.linalg.solve(self.chol_force, jf).reshape(N * 6, self.size))
         return np.concatenate(blocks)
 
@@ -338,11 +456,14 @@ def _report(cfg: Config, prob: _Problem, x: np.ndarray, success: bool, true_anch
     s2 = float(res[:data] @ res[:data] / max(data - prob.size, 1))
     _, sv, vt = np.linalg.svd(prob.data_jacobian(x), full_matrices=False)
     good = sv > UNOBSERVABLE * sv[0]
-    # Posterior covariance: data scaled by the residual variance, plus the prior on the anchors.
-    Jd = J.copy()
-    Jd[:data] *= 1.0 / np.sqrt(max(s2, 1e-12))
-    _, sp, vp = np.linalg.svd(Jd, full_matrices=False)
-    var = vp.T**2 @ (1.0 / np.maximum(sp, 1e-300) ** 2)
+    if ident.covariance == "sandwich":
+        var = np.diag(_sandwich(prob, J, res, data, _lags(cfg)))
+    else:  # the data scaled by the residual variance, plus the prior on the anchors
+        Jd = J.copy()
+        Jd[:data] *= 1.0 / np.sqrt(max(s2, 1e-12))
+        _, sp, vp = np.linalg.svd(Jd, full_matrices=False)
+        var = vp.T**2 @ (1.0 / np.maximum(sp, 1e-300) ** 2)
+    var = var.copy()
     var[3 * n:] = np.where((np.abs(vt[~good][:, 3 * n:]) > 1e-6).any(axis=0), np.inf, var[3 * n:])  # offsets: no prior
     std = np.sqrt(var)
     anchors, rest, k = prob.unpack(x)
@@ -370,6 +491,39 @@ def _report(cfg: Config, prob: _Problem, x: np.ndarray, success: bool, true_anch
         residual_sigma=float(np.sqrt(s2)), singular_values=sv, rope_rms=np.sqrt((kin**2).mean(axis=0)), warnings=warnings,
         true_anchors=None if true_anchors is None else np.asarray(true_anchors, dtype=float), success=bool(success),
     )
+
+def _lags(cfg: Config) -> int:
+    """Newey-West bandwidth, points: identification.hac_lags, or (0) the longer of the Savitzky-Golay window and
+    three time constants c / k of the rope law (how far the residuals of one drive stay correlated)."""
+    ident, mech = cfg.identification, cfg.mechanism
+    if ident.hac_lags:
+        return ident.hac_lags
+    tau = mech.rope_damping / mech.rope_stiffness / cfg.environment.control_period
+    return int(max(ident.smoothing | 1, np.ceil(3 * tau)))
+
+
+def _sandwich(prob: _Problem, J: np.ndarray, res: np.ndarray, data: int, lags: int) -> np.ndarray:
+    """(P, P) heteroscedasticity- and autocorrelation-consistent covariance of the parameters,
+    ``H^-1 (S + J_prior^T J_prior) H^-1`` with ``H = J^T J`` (data and prior rows of the weighted whitened problem)
+    and S the Newey-West (Bartlett, ``lags`` points) long-run covariance of the per-point scores ``J_t^T r_t``
+    within each drive, times N / (N - P) for the P parameters fitted to the N points: it takes the residuals as they are (model error, the low-pass of the tension noise in the
+    elongation, the Savitzky-Golay window shared by neighbouring accelerations) instead of independent and as
+    modelled."""
+    N, n = len(prob.poses), prob.n
+    rows = J[:data] * res[:data, None]
+    score = rows[: N * n].reshape(N, n, -1).sum(axis=1)
+    if data > N * n:
+        score += rows[N * n:].reshape(N, 6, -1).sum(axis=1)
+    S = score.T @ score
+    for lag in range(1, min(lags, N - 1) + 1):
+        same = prob.segment[lag:] == prob.segment[:-lag]
+        cross = score[lag:][same].T @ score[:-lag][same]
+        S += (1.0 - lag / (lags + 1.0)) * (cross + cross.T)
+    S *= N / max(N - J.shape[1], 1)
+    prior = J[data:]
+    H_inv = np.linalg.pinv(J.T @ J)
+    return H_inv @ (S + prior.T @ prior) @ H_inv
+
 
 
 def identify_all(cfg: Config, sets: list[tuple[dict, Drives]], robots: list[int] | None = None,
@@ -452,16 +606,34 @@ def drive_robots(cfg: Config, anchors: np.ndarray, agents: list, targets) -> lis
 def reconstruct(cfg: Config, anchors: np.ndarray, sets: list[tuple[dict, Drives]], on_progress=None) -> dict:
     """Identify every robot from its (noisy) drives ``sets`` and hand it over to the planner: errors of the identified
     anchors and the hand-over metrics (:func:`cdpr_ti.apps.planner.hand_over`) with the identified, true and
-    nominal geometry to the goal grid."""
+    nominal geometry to the goal grid; then each robot identified again from its agents' drives and the identified
+    model's hand-over drives (sensor noise added), and the hand-over with that refined geometry."""
+    from cdpr_ti.apps.measurement import add_noise
     from cdpr_ti.apps.planner import goal_grid, hand_over
 
-    results = identify_all(cfg, sets, on_progress=(lambda j: on_progress("identify", j, len(anchors))) if on_progress else None)
+    def progress(what):
+        return (lambda j, n=len(anchors): on_progress(what, j, n)) if on_progress else None
+
+    goals = goal_grid(cfg)
+    results = identify_all(cfg, sets, on_progress=progress("identify"))
     identified = np.stack([r.anchors for _, r, _ in results])
     beliefs = {"identified": identified, "true": anchors, "nominal": np.asarray(cfg.mechanism.anchors, float)[None]}
-    handover = hand_over(cfg, anchors, beliefs, goal_grid(cfg),
-                         on_progress=(lambda j, n: on_progress("hand over", j, n)) if on_progress else None)
-    return {"identification": error_stats([r for _, r, _ in results]), "hand_over": handover,
-            "results": results, "goals": goal_grid(cfg)}
+    record: dict = {}
+    handover = hand_over(cfg, anchors, beliefs, goals, on_progress=progress("hand over"), record=record)
+    noise = cfg.identification.noise
+    planned = add_noise(record["identified"][1], noise, seed=noise.seed + len(sets))
+    G, refined = len(goals), []
+    for r, first, _ in results:
+        own, truth, _ = robot_drives(sets, r)
+        extra = [Drives(*(a[i: i + 1] for a in (planned.poses, planned.tensions, planned.rope_commands, planned.valid,
+                                                planned.anchors))) for i in range(r * G, r * G + G)]
+        refined.append(identify_robot(cfg, own + [d for d in extra if int(d.valid_steps[0]) > 0], truth,
+                                      initial_anchors=first.anchors))
+        if on_progress:
+            on_progress("refine", r + 1, len(anchors))
+    handover.update(hand_over(cfg, anchors, {"refined": np.stack([r.anchors for r in refined])}, goals))
+    return {"identification": error_stats([r for _, r, _ in results]), "refined": error_stats(refined),
+            "hand_over": handover, "results": results, "goals": goals}
 
 
 def planner_baselines(cfg: Config, anchors: np.ndarray, agent_drives: list[tuple[str, np.ndarray, Drives]]):

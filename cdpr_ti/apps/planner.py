@@ -201,14 +201,25 @@ def goal_grid(cfg: Config) -> np.ndarray:
     return pose0[:3] + offsets
 
 
+def spread_goals(goals: np.ndarray, count: int, origin: np.ndarray) -> np.ndarray:
+    """``count`` of ``goals`` (G, 3) spread out: first the farthest from ``origin``, then each the farthest from
+    those already chosen (farthest-point order)."""
+    goals = np.asarray(goals, dtype=float)
+    chosen = [int(np.argmax(np.linalg.norm(goals - origin, axis=1)))]
+    while len(chosen) < min(count, len(goals)):
+        gap = np.min(np.linalg.norm(goals[:, None] - goals[chosen][None], axis=-1), axis=1)
+        chosen.append(int(np.argmax(gap)))
+    return goals[chosen]
+
+
 def hand_over(cfg: Config, anchors: np.ndarray, beliefs: dict[str, np.ndarray], goals: np.ndarray,
-              on_progress=None) -> dict[str, dict]:
+              on_progress=None, record: dict | None = None) -> dict[str, dict]:
     """Drive robots with true ``anchors`` (R, n, 3) to every goal position (G, 3) with the planner under each belief
     (name -> (R, n, 3) or (1, n, 3) anchors), in drive mode for planner.duration. Per belief: valid_fraction (of all
     planned steps), tracking_mm (mean distance of the platform to the planned pose over valid points), planned
     (fraction of drives whose plan reaches the goal), reached (fraction ending valid within planner.reach_tolerance of
     the goal), final_error_mm (median over drives ending valid with a complete plan), workspace_m3 (reached x volume of
-    the goal box)."""
+    the goal box). ``record``: when given, record[name] = (Plan, Drives) of each belief's R x G drives (robot-major)."""
     from cdpr_ti.apps.drive_quality import drive, drive_config
     from cdpr_ti.config import make_config
 
@@ -223,6 +234,8 @@ def hand_over(cfg: Config, anchors: np.ndarray, beliefs: dict[str, np.ndarray], 
         believed = np.broadcast_to(np.asarray(believed, dtype=float), anchors.shape)
         plan = plan_to_goals(dcfg, np.repeat(believed, G, 0), goal_rep)
         d = drive(dcfg, PlannedController(dcfg, plan.commands), true)
+        if record is not None:
+            record[name] = (plan, d)
         steps = d.valid_steps
         T = d.max_steps
         prefix = np.arange(T + 1)[None] <= steps[:, None]
