@@ -113,6 +113,7 @@ def test_encoder_counts_per_turn_scale_the_setpoint():
             group.enable()
             group.home()
             group.command([2 * math.pi * 0.02 * 0.25])  # a quarter drum turn = 2048 counts
+            group.feedback()  # 'p' has no reply: a round trip makes sure the board has taken it (lines in order)
             assert twin.emulators[0].setpoint(0) == pytest.approx(2048.0, abs=1e-6)
 
 
