@@ -44,6 +44,11 @@ class Drives:
         """(R, T + 1, 3) platform origin, m."""
         return self.poses[..., :3]
 
+    def robot(self, index: int) -> Drives:
+        """The drive of robot ``index`` alone, as a one-robot Drives."""
+        sl = slice(index, index + 1)
+        return Drives(self.poses[sl], self.tensions[sl], self.rope_commands[sl], self.valid[sl], self.anchors[sl])
+
     @property
     def valid_steps(self) -> np.ndarray:
         """(R,) valid points before the first violation: a drive whose step k (0-based) is the first to violate a

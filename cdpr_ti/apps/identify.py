@@ -98,8 +98,7 @@ def robot_drives(sets: list[tuple[dict, Drives]], robot: int) -> tuple[list[Driv
         if not same:
             notes.append(f"{meta.get('group', '?')}: {meta.get('label', '?')} drove other robots (e.g. rotated); skipped")
             continue
-        sl = slice(robot, robot + 1)
-        out.append(Drives(d.poses[sl], d.tensions[sl], d.rope_commands[sl], d.valid[sl], d.anchors[sl]))
+        out.append(d.robot(robot))
     truth = None if np.isnan(ref).any() else np.asarray(ref, dtype=float)
     return out, truth, notes
 
@@ -625,8 +624,7 @@ def reconstruct(cfg: Config, anchors: np.ndarray, sets: list[tuple[dict, Drives]
     G, refined = len(goals), []
     for r, first, _ in results:
         own, truth, _ = robot_drives(sets, r)
-        extra = [Drives(*(a[i: i + 1] for a in (planned.poses, planned.tensions, planned.rope_commands, planned.valid,
-                                                planned.anchors))) for i in range(r * G, r * G + G)]
+        extra = [planned.robot(i) for i in range(r * G, r * G + G)]
         refined.append(identify_robot(cfg, own + [d for d in extra if int(d.valid_steps[0]) > 0], truth,
                                       initial_anchors=first.anchors))
         if on_progress:
