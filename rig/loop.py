@@ -8,7 +8,8 @@ loop never runs late periods back to back; the winches hold their setpoint meanw
 
 Points: point k is what period k measured (pose, tensions) with the rope command d_k sent before it (the sum of the
 commands of periods 0..k-1), exactly as point k of ``cdpr-ti evaluate``'s drives; period k then commands
-d_{k+1} = d_k + action * action_bound + compensator. A drive has Tf/Ts commands and Tf/Ts + 1 points, and stops at the
+d_{k+1} = d_k + action * action_bound + compensator (the action as :func:`cdpr_ti.envs.task.applied_action`
+carries it out, with ``environment.winch_acceleration`` as in simulation). A drive has Tf/Ts commands and Tf/Ts + 1 points, and stops at the
 first point that breaks a drive constraint, like the drives evaluation scores.
 """
 
@@ -27,7 +28,7 @@ import numpy as np
 from cdpr_ti.apps.drive_quality import Drives
 from cdpr_ti.config import Config
 from cdpr_ti.envs.observation import ObservationBuilder
-from cdpr_ti.envs.task import compensator_active, compensator_command
+from cdpr_ti.envs.task import applied_action, compensator_active, compensator_command
 from rig.errors import RigError
 from rig.pose import PoseSource
 from rig.safety import Fault, Limits, SafetyMonitor, State
@@ -362,7 +363,7 @@ class RigDriver:
                 builder.reset(frame) if k == 0 else builder.push(frame)
                 obs = builder.observation()
                 t_obs = time.monotonic()
-                action = np.clip(np.asarray(policy.act(obs), dtype=float).reshape(n), -1.0, 1.0)
+                action = applied_action(cfg, np.asarray(policy.act(obs), dtype=float).reshape(1, n), last_action[None])[0]
                 t_agent = time.monotonic()
                 delta = action * bound
                 if compensate:

@@ -114,7 +114,9 @@ def reconstruct_rig(cfg: Config, agents: list[tuple[str, object]], goals: np.nda
                 rs = cfg.rig.session
                 actions = retrace_actions(path, settings.environment.action_bound, rs.retrace_speed,
                                           round(rs.settle / settings.environment.control_period))
-                run("retrace", label, settings, ScheduledActions(actions), len(actions), compensate=True)
+                exact = make_config(settings, overrides={"environment.winch_acceleration": None,  # replayed as planned
+                                                         "environment.action_meaning": "rope_step"})
+                run("retrace", label, exact, ScheduledActions(actions), len(actions), compensate=True)
                 return out.stopped is None
 
             for label, agent in agents:

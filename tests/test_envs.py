@@ -398,6 +398,58 @@ def test_resetting_some_robots_leaves_the_history_of_the_others(history):
     frame_dim = task.observations.frame_dim
     np.testing.assert_array_equal(after[0, frame_dim:2 * frame_dim], after[0, :frame_dim])
 
+def test_winch_acceleration_limits_how_fast_the_applied_action_changes():
+    """A bang-bang request: the rope commands follow the request at most a Ts^2 per step per step, the previous-action
+    slot of the observation holds the applied action, and a reset starts from rest."""
+    from cdpr_ti.envs.task import DriveTask
+
+    accel, ts = 0.2, 0.025  # m/s^2, s
+    cfg = load_config(overrides={**PLAIN, "environment.observation.include_actions": True, "compensator.mode": "off",
+                                 "environment.winch_acceleration": accel, "environment.episode_duration": 1.0})
+    task = DriveTask(cfg, 2)
+    task.reset(seed=0)
+    most = accel * ts**2  # m of rope per step, per step
+    signs = np.array([1, -1, 1, -1, -1, 1, -1, 1])
+    rope_step, reeled = np.zeros(8), np.zeros(8)  # m per step and m in all, integrated here by hand
+    for k in range(30):
+        request = (1.0 if k % 10 < 5 else -1.0) * signs  # +-1 for 5 steps, then the other way for 5
+        task.step(np.repeat(request[None], 2, axis=0))
+        rope_step = rope_step + np.clip(request * BOUND - rope_step, -most, most)
+        reeled += rope_step
+        np.testing.assert_allclose(task.sim.rope_command, np.repeat(reeled[None], 2, 0), atol=1e-12)
+        np.testing.assert_allclose(task.observation()[:, 14:], np.repeat(rope_step[None], 2, 0) / BOUND, atol=1e-6)
+    assert np.abs(rope_step).max() <= 5 * most + 1e-15  # never near the unlimited 3 mm per step
+    task.reset()
+    assert (task.last_action == 0.0).all()
+
+
+def test_rope_acceleration_actions_command_the_change_of_the_rope_step():
+    from cdpr_ti.envs.task import DriveTask
+
+    accel, ts = 0.2, 0.025
+    cfg = load_config(overrides={**PLAIN, "environment.observation.include_actions": True, "compensator.mode": "off",
+                                 "environment.winch_acceleration": accel, "environment.action_meaning": "rope_acceleration"})
+    task = DriveTask(cfg, 1)
+    task.reset(seed=0)
+    most = accel * ts**2
+    requests = np.array([1.0, 1.0, 0.5, 0.0, -0.25, -1.0])
+    expected_steps = np.cumsum(requests) * most  # m per step: the speed integrates the commanded acceleration
+    for k, a in enumerate(requests):
+        before = task.sim.rope_command.copy()
+        task.step(np.full((1, 8), a))
+        np.testing.assert_allclose(task.sim.rope_command - before, expected_steps[k], atol=1e-15)
+    full = DriveTask(cfg, 1)
+    full.reset(seed=0)
+    for _ in range(60):  # 1 / (most / action_bound) = 24 steps to full speed, then held there
+        full.step(np.ones((1, 8)))
+    np.testing.assert_allclose(full.last_action, 1.0)
+
+
+def test_rope_acceleration_needs_a_winch_acceleration():
+    with pytest.raises(ValueError, match="environment.winch_acceleration"):
+        load_config(overrides={"environment.action_meaning": "rope_acceleration"})
+
+
 # -- compensator -----------------------------------------------------------------------------------
 
 

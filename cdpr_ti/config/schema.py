@@ -231,6 +231,15 @@ class Environment(Section):
     control_period: Positive = Field(0.025, description="Ts: time between agent actions, s.")
     episode_duration: Positive = Field(5.0, description="Tf: episode length, s (Tf/Ts steps, then truncation).")
     action_bound: Positive = Field(0.003, description="A normalized action of +-1 reels +-this much rope per step, m.")
+    winch_acceleration: Positive | None = Field(
+        None, description="Largest acceleration of the commanded rope speed, m/s^2 (a winch's finite acceleration): "
+        "the applied action moves toward the requested one by at most winch_acceleration * Ts^2 / action_bound per "
+        "step; the compensator adds on top. None: the action is applied as given (the paper).")
+    action_meaning: Literal["rope_step", "rope_acceleration"] = Field(
+        "rope_step", description="'rope_step': an action of +-1 reels +-action_bound of rope this step (the paper); "
+        "'rope_acceleration': +-1 changes the rope step by +-winch_acceleration * Ts^2 (the rope step held within "
+        "+-action_bound), so the agent commands the winch's acceleration and its speed is the previous action of "
+        "the observation. Needs winch_acceleration.")
     target: Vec3 = Field([0.8, 0.0, 0.75], description="Target position of the platform frame origin for the reward, m.")
     termination: Literal["train", "drive"] = Field(
         "train",
@@ -239,6 +248,13 @@ class Environment(Section):
     )
     observation: Observation = Field(default_factory=Observation)
     sensors: Sensors = Field(default_factory=Sensors)
+
+    @model_validator(mode="after")
+    def _acceleration_needs_a_limit(self):
+        if self.action_meaning == "rope_acceleration" and self.winch_acceleration is None:
+            raise ValueError("environment.action_meaning = 'rope_acceleration' needs environment.winch_acceleration "
+                             "(m/s^2, > 0): the acceleration an action of +-1 commands")
+        return self
 
     @property
     def max_steps(self) -> int:

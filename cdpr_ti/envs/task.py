@@ -26,6 +26,22 @@ def compensator_command(cfg: Config, tension: np.ndarray) -> np.ndarray:
     return command
 
 
+def applied_action(cfg: Config, action: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """The normalized rope step (x action_bound: m this step) the winches carry out after the ``previous`` one.
+
+    ``action`` is clipped to [-1, 1]. environment.action_meaning 'rope_step': the action itself, with
+    ``environment.winch_acceleration`` moved from ``previous`` by at most winch_acceleration * Ts^2 / action_bound;
+    'rope_acceleration': ``previous`` plus the action times that most, held within [-1, 1]. (N, n) -> (N, n)."""
+    action = np.clip(action, -1.0, 1.0)
+    env = cfg.environment
+    if env.winch_acceleration is None:
+        return action
+    most = env.winch_acceleration * env.control_period**2 / env.action_bound
+    if env.action_meaning == "rope_acceleration":
+        return np.clip(previous + action * most, -1.0, 1.0)
+    return previous + np.clip(action - previous, -most, most)
+
+
 def compensator_active(cfg: Config) -> bool:
     mode = cfg.compensator.mode
     return mode == "always" or (mode == "drive" and cfg.environment.termination == "drive")
@@ -163,11 +179,13 @@ class DriveTask:
         self.observations.reset(self._measure(mask), mask)
 
     def step(self, action: np.ndarray, frozen: np.ndarray | None = None):
-        """One control step. action (N, n) in [-1, 1]; robots in ``frozen`` get no command.
+        """One control step. action (N, n) in [-1, 1] (as :func:`applied_action` carries it out); robots in
+        ``frozen`` get no command.
 
         Returns reward (N,), terminated (N,), truncated (N,) and an info dict of (N, ...) arrays.
         """
-        action = np.clip(np.asarray(action, dtype=float).reshape(self.num_envs, self.n), -1.0, 1.0)
+        action = applied_action(self.cfg, np.asarray(action, dtype=float).reshape(self.num_envs, self.n),
+                                self.last_action)
         delta = action * self.cfg.environment.action_bound
         if self.compensate:
             delta = delta + compensator_command(self.cfg, self.measured_tension)
