@@ -79,3 +79,12 @@ def test_png_summary_is_a_picture(small_evaluation, tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     h, w = matplotlib.image.imread(path).shape[:2]
     assert h > 500 and w > 500
+
+
+def test_png_draws_a_planar_robot_in_its_plane(small_evaluation):
+    from cdpr_ti.adapters.png_summary import view_axes
+    from cdpr_ti.config import load_config
+
+    assert view_axes(small_evaluation) == ((0, 1), "from above")
+    planar = type(small_evaluation)(**{**vars(small_evaluation), "config": load_config(preset="planar4")})
+    assert view_axes(planar) == ((0, 2), "in the x-z plane")

@@ -58,6 +58,7 @@ def test_onnx_metadata_describes_the_driver(agent, session):
     props = meta.custom_metadata_map
     assert props["cdpr_ti.obs_dim"] == "44" and props["cdpr_ti.act_dim"] == "8"
     assert props["cdpr_ti.action_bound"] == "0.003" and props["cdpr_ti.target"] == "0.8,0,0.75"
+    assert props["cdpr_ti.action_meaning"] == "rope_step" and props["cdpr_ti.winch_acceleration"] == "none"
     assert props["cdpr_ti.observation"].startswith("2 frames of 22, newest first")
     assert "[mechanism]" in props["cdpr_ti.config"]
     assert "(batch, 44)" in meta.description

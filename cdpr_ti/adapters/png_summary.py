@@ -18,25 +18,32 @@ from cdpr_ti.atomic import atomic_write_bytes  # noqa: E402
 COLORS = ["#e69f00", "#56b4e9", "#009e73", "#cc79a7", "#d55e00", "#0072b2", "#f0e442", "#787878"]
 
 
-def _top_view(ax, evaluation: Evaluation, sets: list[DriveSet], title: str) -> None:
+def view_axes(evaluation: Evaluation) -> tuple[tuple[int, int], str]:
+    """The two position axes the trajectories are drawn in (x-y from above; x-z for a planar robot) and a caption."""
+    return ((0, 2), "in the x-z plane") if evaluation.config.mechanism.dof == "planar" else ((0, 1), "from above")
+
+
+def _trajectory_view(ax, evaluation: Evaluation, sets: list[DriveSet], title: str) -> None:
     mech = evaluation.config.mechanism
     pose0, bounds = np.asarray(mech.initial_pose), np.asarray(mech.pose_bounds)
+    (i, j), _ = view_axes(evaluation)
     labels = list(dict.fromkeys(s.label for s in evaluation.sets))
     for s in sets:
         color = COLORS[labels.index(s.label) % len(COLORS)]
         d = s.drives
         for r, k in enumerate(d.valid_steps):
-            ax.plot(d.positions[r, : k + 1, 0], d.positions[r, : k + 1, 1], color=color, lw=0.6, alpha=0.6)
-        ax.plot(*s.target[:2], marker="*", ms=12, color=color, mec="k", label=f"{s.label}")
-    ax.add_patch(plt.Rectangle(pose0[:2] - bounds[:2], 2 * bounds[0], 2 * bounds[1], fill=False, ls="--", color="0.6"))
+            ax.plot(d.positions[r, : k + 1, i], d.positions[r, : k + 1, j], color=color, lw=0.6, alpha=0.6)
+        ax.plot(s.target[i], s.target[j], marker="*", ms=12, color=color, mec="k", label=f"{s.label}")
+    corner = pose0[[i, j]] - bounds[[i, j]]
+    ax.add_patch(plt.Rectangle(corner, 2 * bounds[i], 2 * bounds[j], fill=False, ls="--", color="0.6"))
     ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
+    ax.set_xlabel("xyz"[i] + " (m)")
+    ax.set_ylabel("xyz"[j] + " (m)")
     ax.set_title(title, fontsize=10)
 
 
 def write_png(evaluation: Evaluation, path: str | Path) -> Path:
-    """Top views of the trajectories (agents; a second group), valid points per drive, valid fraction vs progress."""
+    """Views of the trajectories (agents; a second group), valid points per drive, valid fraction vs progress."""
     groups = list(evaluation.groups)
     by_group = {g: [s for s in evaluation.sets if s.group == g] for g in groups}
     main = groups[0]
@@ -44,13 +51,14 @@ def write_png(evaluation: Evaluation, path: str | Path) -> Path:
     second = next((g for g in others if "rotated" in g), None) or next((g for g in others if g.startswith("nominal")), None)
     fig, axes = plt.subplots(2, 2, figsize=(12, 11))
     g0 = evaluation.groups[main]
-    _top_view(axes[0, 0], evaluation, by_group[main],
-              f"(a) {main}: valid trajectories from above\nvalid {g0['valid_fraction']:.1%}, progress {g0['progress']:.3f} m")
+    _, caption = view_axes(evaluation)
+    _trajectory_view(axes[0, 0], evaluation, by_group[main],
+                     f"(a) {main}: valid trajectories {caption}\nvalid {g0['valid_fraction']:.1%}, progress {g0['progress']:.3f} m")
     axes[0, 0].legend(fontsize=7, loc="lower left")
     if second:
         g1 = evaluation.groups[second]
-        _top_view(axes[0, 1], evaluation, by_group[second],
-                  f"(b) {second}\nvalid {g1['valid_fraction']:.1%}, progress {g1['progress']:.3f} m")
+        _trajectory_view(axes[0, 1], evaluation, by_group[second],
+                         f"(b) {second}\nvalid {g1['valid_fraction']:.1%}, progress {g1['progress']:.3f} m")
     else:
         axes[0, 1].axis("off")
     ax = axes[1, 0]

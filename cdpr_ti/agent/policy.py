@@ -119,6 +119,9 @@ def onnx_metadata(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, str]:
     meta = {"cdpr_ti.obs_dim": str(obs_dim), "cdpr_ti.act_dim": str(act_dim),
             "cdpr_ti.action_bound": f"{cfg.environment.action_bound:g}",
             "cdpr_ti.target": ",".join(f"{v:g}" for v in cfg.environment.target),
+            "cdpr_ti.action_meaning": cfg.environment.action_meaning,
+            "cdpr_ti.winch_acceleration": ("none" if cfg.environment.winch_acceleration is None
+                                           else f"{cfg.environment.winch_acceleration:g}"),
             "cdpr_ti.config": to_toml(cfg)}
     if size == obs_dim:  # a policy that does not fit its config.toml gets no layout rather than a wrong one
         meta["cdpr_ti.observation"] = layout
