@@ -1,7 +1,8 @@
 """Wall time and environment steps for agents to reach the drive-quality goal, per target and seed, beside the paper's.
 
     python benchmarks/train_time.py [--targets paper | x,y,z;x,y,z] [--seeds 0,1,2] [--total-steps N]
-                                    [--grid] [--no-anchor-comparison] [--set KEY=VALUE ...]
+                                    [--grid] [--no-anchor-comparison] [--set KEY=VALUE ...] [--json FILE]
+    python benchmarks/train_time.py --summarize FILE [FILE ...]
 
 Trains one agent per target and seed with the default configuration (plus any --set) and reads its evaluation
 rows (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator): the
@@ -12,7 +13,9 @@ bar (also <= 2 drives under 150 points and |alpha|, |beta| <= 0.3 rad over valid
 default robustness grid (worst cell, cells with >= 95% valid and >= 0.4 m). Per target: every seed, the mean and
 the worst over seeds. With one target and one seed and unless --no-anchor-comparison, the same budget (steps) is
 trained with the other ``training.anchors`` setting and both are reported side by side, with the ratio of their
-wall times measured in this process.
+wall times measured in this process. ``--json`` keeps every finished run's figures (and grid rows) in a file,
+rewritten atomically after each run, so that runs split over several processes (one per core) can be printed as
+one table with ``--summarize``.
 
 The paper's reference (Zhang & Guo 2024): 800 episodes in about 30 minutes on a 6-thread
 i7-8700K (TF-Agents, one robot). That is another machine, so the ratio printed against it is only
@@ -22,6 +25,7 @@ an order of magnitude, not a like-for-like speed-up.
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +36,7 @@ from rich.table import Table
 
 from cdpr_ti.agent import Agent
 from cdpr_ti import run_dir as rd
+from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL, drive_config, evaluation_anchors, policy_controller
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_grid
 from cdpr_ti.apps.train import PAPER_TARGETS, row_qualities, train
@@ -95,7 +100,23 @@ def grid_figures(cfg, agent) -> dict:
     rows = robustness_grid(ecfg, [("agent", agent)], GridAxes(), baselines=False).rows
     worst = min(rows, key=lambda r: (r["valid_fraction"], r["progress"]))
     return {"cells": len(rows), "meeting": sum(meets(r) for r in rows), "worst_valid": worst["valid_fraction"],
-            "min_progress": min(r["progress"] for r in rows)}
+            "min_progress": min(r["progress"] for r in rows),
+            "mean_valid": sum(r["valid_fraction"] for r in rows) / len(rows), "rows": rows}
+
+
+def json_record(target, seed: int, res: dict) -> dict:
+    """The JSON-serializable part of one run's result (figures only, no config or agent)."""
+    keep = ("wall_s", "first_goal", "best", "held_out", "episodes", "grid")
+    return {"target": list(target), "seed": seed, **{k: res[k] for k in keep if k in res}}
+
+
+def load_records(paths: list[Path]) -> dict:
+    """{target tuple: {seed: record}} from --json files."""
+    results: dict = {}
+    for path in paths:
+        for rec in json.loads(path.read_text()):
+            results.setdefault(tuple(rec["target"]), {})[rec["seed"]] = rec
+    return results
 
 
 def per_target_table(console, results: dict, with_grid: bool) -> None:
@@ -117,11 +138,17 @@ def per_target_table(console, results: dict, with_grid: bool) -> None:
         mean = {k: sum(h[k] for h in held) / len(held) for k in ("valid_fraction", "directionality", "progress", "max_tilt")}
         worst = {"valid_fraction": min(h["valid_fraction"] for h in held), "directionality": min(h["directionality"] for h in held),
                  "progress": min(h["progress"] for h in held), "max_tilt": max(h["max_tilt"] for h in held)}
+        grids = [r["grid"] for r in runs.values()] if with_grid else []
+        grid_summary = {"mean": [f"{sum(g['meeting'] for g in grids) / len(grids):.1f}/{grids[0]['cells']}",
+                                 f"mean valid {sum(g['mean_valid'] for g in grids) / len(grids):.1%}"],
+                        "worst": [f"{min(g['meeting'] for g in grids)}/{grids[0]['cells']}",
+                                  f"{min(g['worst_valid'] for g in grids):.1%}, {min(g['min_progress'] for g in grids):.2f} m"]
+                        } if grids else {"mean": [], "worst": []}
         for name, q, t in (("mean", mean, sum(times) / len(times)), ("worst", worst, max(times))):
             table.add_row(str(target), name, f"{t:.0f} s" if t != float("inf") else "never", "",
                           f"{q['valid_fraction']:.1%} valid, dir {q['directionality']:.2f}, {q['progress']:.3f} m, "
                           f"tilt {q['max_tilt']:.2f} rad", f"{sum(h['nominal_goal'] for h in held)}/{len(held)}",
-                          *([""] * (2 if with_grid else 0)), style="bold")
+                          *grid_summary[name], style="bold")
     console.print(table)
 
 
@@ -134,14 +161,21 @@ def main() -> None:
     parser.add_argument("--no-anchor-comparison", action="store_true")
     parser.add_argument("--set", dest="sets", action="append", default=[], help="config override KEY=VALUE")
     parser.add_argument("--out", type=Path, default=None, help="keep the run directories here (default: a temp dir)")
+    parser.add_argument("--json", type=Path, default=None, help="write the finished runs' figures here after each run")
+    parser.add_argument("--summarize", type=Path, nargs="+", default=None, help="print the table of --json files and stop")
     args = parser.parse_args()
+    if args.summarize:
+        results = load_records(args.summarize)
+        per_target_table(Console(width=160), results, all("grid" in r for runs in results.values() for r in runs.values()))
+        return
     targets = parse_targets(args.targets)
     seeds = [int(v) for v in args.seeds.split(",")]
     console = Console(width=160)
     base = args.out or Path(tempfile.mkdtemp(prefix="cdpr_train_time_"))
     console.print(f"torch threads: {torch.get_num_threads()}; run directories under {base}")
-    if len(targets) > 1 or len(seeds) > 1:
+    if len(targets) > 1 or len(seeds) > 1 or args.json:
         results: dict = {}
+        records: list[dict] = []
         for target in targets:
             for seed in seeds:
                 sets = [*args.sets, f"environment.target={list(target)}", f"training.seed={seed}"]
@@ -151,6 +185,9 @@ def main() -> None:
                 if args.grid:
                     res["grid"] = grid_figures(res["cfg"], res["agent"])
                 results.setdefault(target, {})[seed] = res
+                if args.json:
+                    records.append(json_record(target, seed, res))
+                    atomic_write_text(args.json, json.dumps(records, indent=1, default=float))
                 console.print(f"target {target} seed {seed}: {res['wall_s']:.0f} s, held-out {fmt_quality(res['held_out'])}")
         per_target_table(console, results, args.grid)
         return
