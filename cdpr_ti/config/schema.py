@@ -190,7 +190,11 @@ class Simulation(Section):
         "factorization per substep); 'linear_implicit': one Newton step of backward Euler on velocities (first "
         "order); 'semi_implicit': symplectic Euler (explicit; needs substeps of <~ 1.8 ms on the paper robot).",
     )
-    substeps: Annotated[int, Field(ge=1, le=10000)] = Field(2, description="Integrator substeps per control step.")
+    substeps: Annotated[int, Field(ge=1, le=10000)] = Field(
+        8,
+        description="Integrator substeps per control step. 8 (3.1 ms at 25 ms steps) keeps both rope-law readings "
+        "within 0.05 mm and 0.5 N of the fine-tolerance ODE model in the taut regime; 2 was the default before 0.3.",
+    )
     length_profile: Literal["ramp", "hold"] = Field(
         "ramp",
         description="How a rope command moves within a control step: 'ramp' at constant winch speed, or 'hold' "

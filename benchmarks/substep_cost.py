@@ -1,0 +1,72 @@
+"""What the integrator's substeps cost: training and evaluation wall time per substep count, same process.
+
+    python benchmarks/substep_cost.py [--substeps 2,8] [--total-steps 30000] [--repeats 2] [--set KEY=VALUE ...]
+
+Trains ``--total-steps`` transitions (with its drive-quality evaluations) once per substep count and repeat,
+interleaved so that a machine's load drifts over all of them alike, after one untimed warm-up training per count
+(Taichi compiles a kernel per substep count). Prints the median wall time of each and its ratio to the first count,
+plus the kernel's share: one control step of 64 and of 300 robots timed alone. Ratios within one process hold as
+ratios on other machines; the absolute times do not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from cdpr_ti.apps.train import train
+from cdpr_ti.config import load_config
+from cdpr_ti.envs.robots import make_sim
+
+
+def kernel_seconds(cfg, robots: int, calls: int = 200) -> float:
+    """Seconds per control step of ``robots`` robots at zero rope commands."""
+    sim = make_sim(cfg, robots)
+    zero = np.zeros((robots, cfg.mechanism.num_cables))
+    sim.step(zero)
+    start = time.perf_counter()
+    for _ in range(calls):
+        sim.step(zero)
+    return (time.perf_counter() - start) / calls
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--substeps", default="2,8")
+    parser.add_argument("--total-steps", type=int, default=30_000)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--set", dest="sets", action="append", default=[], help="config override KEY=VALUE")
+    args = parser.parse_args()
+    counts = [int(v) for v in args.substeps.split(",")]
+    cfgs = {s: load_config(overrides=[*args.sets, f"simulation.substeps={s}", f"training.total_steps={args.total_steps}"])
+            for s in counts}
+    walls: dict[int, list[float]] = {s: [] for s in counts}
+    with tempfile.TemporaryDirectory() as tmp:
+        for s in counts:  # warm-up: compile this count's kernels
+            train(load_config(overrides=[*args.sets, f"simulation.substeps={s}", "training.total_steps=2000",
+                                         "agent.learning_starts=500", "training.eval_every=1000"]), Path(tmp) / f"warm{s}")
+        for rep in range(args.repeats):
+            for s in counts:
+                start = time.perf_counter()
+                train(cfgs[s], Path(tmp) / f"s{s}_r{rep}")
+                walls[s].append(time.perf_counter() - start)
+    base = statistics.median(walls[counts[0]])
+    table = Table(title=f"Training {args.total_steps:,} transitions with evaluations, median of {args.repeats}, same process")
+    for col in ("substeps", "training wall s", "ratio", "kernel ms, 64 robots", "kernel ms, 300 robots"):
+        table.add_column(col, justify="right")
+    for s in counts:
+        wall = statistics.median(walls[s])
+        table.add_row(str(s), f"{wall:.1f}", f"{wall / base:.2f}", f"{kernel_seconds(cfgs[s], 64) * 1e3:.2f}",
+                      f"{kernel_seconds(cfgs[s], 300) * 1e3:.2f}")
+    Console(width=120).print(table)
+
+
+if __name__ == "__main__":
+    main()
