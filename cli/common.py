@@ -61,6 +61,17 @@ def driving_config(runs: list[Path], preset: str | None, config: Path | None, ov
     return cfg
 
 
+def warn_compensator_changes(cfg: Config, agents: list) -> None:
+    """Print a warning for every agent that is driven with another compensator than it was trained with."""
+    from cdpr_ti.apps.evaluate import compensator_changes
+
+    for label, agent in agents:
+        changes = compensator_changes(cfg, agent)
+        if changes:
+            err.print(f"[yellow]warning[/]: {label} is driven with another compensator than it was trained with "
+                      f"({'; '.join(changes)}); the compensator comes from the first run's config.toml or --set")
+
+
 def load_agent(run: Path, which: str, missing_hint: str = ""):
     """``Agent.load(run, which)``, or exit 2 with a message naming RUN_DIR, the file or the config field."""
     from cdpr_ti.agent import Agent

@@ -13,7 +13,7 @@ from rich.table import Table
 from cdpr_ti.config import ConfigError, load_config, to_toml
 from cdpr_ti.run_dir import RunFileError
 from cli.common import (ConfigOpt, PresetOpt, SetOpt, check_backend, check_output_path, driving_config, err, fail,
-                        fail_run_file, load_agent, load_run_config, out, resolve)
+                        fail_run_file, load_agent, load_run_config, out, resolve, warn_compensator_changes)
 
 app = typer.Typer(help="Drive cable-driven parallel robots of unknown geometry. Every command reads the same configuration (--preset, --config FILE, --set a.b=v).", no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
 config_app = typer.Typer(help="Show or check configurations.", no_args_is_help=True)
@@ -232,7 +232,7 @@ def evaluate(
     """Drive unknown robots with trained agents and model-based baselines; tables, JSON, .rrd, .npz, PNG."""
     import time as _time
 
-    from cdpr_ti.apps.evaluate import agent_config, evaluate as run_evaluation, save_json, save_trajectories
+    from cdpr_ti.apps.evaluate import agent_config, compensator_changes, evaluate as run_evaluation, save_json, save_trajectories
 
     options = {key: value for key, value in (("robots", robots), ("seed", seed), ("policy", which), ("rotate_deg", rotate))
                if value is not None}
@@ -259,6 +259,7 @@ def evaluate(
             agent_config(cfg, agent)
     except ValueError as e:
         fail([("RUN_DIR", str(e))])
+    warn_compensator_changes(cfg, agents)
     with Progress(TextColumn("[bold]evaluate"), BarColumn(), MofNCompleteColumn(), TextColumn("drivers {task.fields[info]}"),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True) as bar:
         task = bar.add_task("evaluate", total=None, info="")

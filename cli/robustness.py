@@ -11,7 +11,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from cli.common import ConfigOpt, PresetOpt, SetOpt, check_output_path, driving_config, err, fail, load_agent, out
+from cli.common import (ConfigOpt, PresetOpt, SetOpt, check_output_path, driving_config, err, fail, load_agent, out,
+                        warn_compensator_changes)
 
 
 def _values(option: str, text: str | None, convert, default: tuple) -> tuple:
@@ -102,6 +103,7 @@ def register(app: typer.Typer) -> None:
                 agent_config(cfg, agent)
         except ValueError as e:
             fail([("RUN_DIR", str(e))])
+        warn_compensator_changes(cfg, agents)
         cells = len(axes.cells())
         err.print(f"{cells} cells x {cfg.evaluation.robots} robots = {cells * cfg.evaluation.robots:,} robots per driver")
         with Progress(TextColumn("[bold]robustness"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),

@@ -248,6 +248,17 @@ def test_evaluate_prints_the_tables_and_writes_every_file(tiny_run, tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
 
 
+def test_evaluate_warns_when_the_compensator_differs_from_the_agents_training(tiny_run):
+    base = ["evaluate", str(tiny_run), "--robots", "2", "--no-baselines", "--no-rrd"]
+    same = runner.invoke(app, base, env={"COLUMNS": "200"})
+    assert same.exit_code == 0, all_output(same)
+    assert "warning" not in all_output(same)
+    other = runner.invoke(app, [*base, "--set", "compensator.gain=3e-5"], env={"COLUMNS": "200"})
+    assert other.exit_code == 0, all_output(other)
+    text = " ".join(all_output(other).split())
+    assert "warning" in text and "compensator.gain: trained 0.0001, driven 3e-05" in text
+
+
 def test_evaluate_without_runs_drives_the_baselines(tmp_path):
     result = invoke("evaluate", "--robots", "2", "--set", "environment.episode_duration=0.25", "--no-rrd",
                     "--trajectories", str(tmp_path / "t.npz"))

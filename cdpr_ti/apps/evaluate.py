@@ -164,8 +164,17 @@ def agent_config(evaluation_cfg: Config, agent: Agent) -> Config:
             f"mechanism: the agent was trained on a {own.num_cables}-rope {own.dof} robot, the evaluation robots have "
             f"{ev.num_cables} ropes ({ev.dof}); evaluate it with its own configuration (no --preset/--config)"
         )
-    sections = ("mechanism", "randomization", "simulation", "compensator", "evaluation")
-    return agent.config.model_copy(update={s: getattr(evaluation_cfg, s) for s in sections})
+    return agent.config.model_copy(update={s: getattr(evaluation_cfg, s) for s in DRIVING_SECTIONS})
+
+
+DRIVING_SECTIONS = ("mechanism", "randomization", "simulation", "compensator", "evaluation")
+
+
+def compensator_changes(evaluation_cfg: Config, agent: Agent) -> list[str]:
+    """'field: trained X, driven Y' for every compensator field the evaluation sets otherwise than the agent's
+    training did (the compensator is in the loop the agent learned: another gain changes the dynamics it drives)."""
+    own, driven = agent.config.compensator.model_dump(), evaluation_cfg.compensator.model_dump()
+    return [f"compensator.{key}: trained {own[key]!r}, driven {driven[key]!r}" for key in own if own[key] != driven[key]]
 
 
 def evaluate(
