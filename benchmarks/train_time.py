@@ -111,11 +111,15 @@ def json_record(target, seed: int, res: dict) -> dict:
 
 
 def load_records(paths: list[Path]) -> dict:
-    """{target tuple: {seed: record}} from --json files."""
+    """{target tuple: {seed: record}} from --json files (one recipe: a target and seed twice is refused)."""
     results: dict = {}
     for path in paths:
         for rec in json.loads(path.read_text()):
-            results.setdefault(tuple(rec["target"]), {})[rec["seed"]] = rec
+            runs = results.setdefault(tuple(rec["target"]), {})
+            if rec["seed"] in runs:
+                raise SystemExit(f"{path}: target {tuple(rec['target'])} seed {rec['seed']} is already in an earlier "
+                                 "file; summarize the runs of one recipe at a time")
+            runs[rec["seed"]] = rec
     return results
 
 
