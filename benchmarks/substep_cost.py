@@ -5,8 +5,9 @@
 Trains ``--total-steps`` transitions (with its drive-quality evaluations) once per substep count and repeat,
 interleaved so that a machine's load drifts over all of them alike, after one untimed warm-up training per count
 (Taichi compiles a kernel per substep count). Prints the median wall time of each and its ratio to the first count,
-plus the kernel's share: one control step of 64 and of 300 robots timed alone. Ratios within one process hold as
-ratios on other machines; the absolute times do not.
+the same for driving a 16-cell robustness grid (50 robots per cell, zero actions, the compensator on: an
+evaluation's workload), and one control step of 64 and of 300 robots timed alone. Ratios within one process hold
+as ratios on other machines; the absolute times do not.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
+from cdpr_ti.apps.robustness import drive_cells
 from cdpr_ti.apps.train import train
 from cdpr_ti.config import load_config
 from cdpr_ti.envs.robots import make_sim
@@ -37,6 +40,20 @@ def kernel_seconds(cfg, robots: int, calls: int = 200) -> float:
     return (time.perf_counter() - start) / calls
 
 
+GRID_CELLS = [dict(reading=r, damping=c, stiffness=k, sensors="none", delay=d)
+              for r in ("geometric", "elongation") for c in (100.0, 1000.0) for k in (1.0e4, 2.0e4) for d in (0, 2)]
+
+
+def grid_seconds(cfg, robots: int = 50) -> float:
+    """Wall seconds to drive GRID_CELLS x ``robots`` robots for one episode with zero actions."""
+    dcfg = drive_config(cfg)
+    anchors = evaluation_anchors(dcfg, robots, 999)
+    zero = lambda task, t: np.zeros((task.num_envs, cfg.mechanism.num_cables))  # noqa: E731
+    start = time.perf_counter()
+    drive_cells(dcfg, zero, anchors, GRID_CELLS)
+    return time.perf_counter() - start
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--substeps", default="2,8")
@@ -48,23 +65,27 @@ def main() -> None:
     cfgs = {s: load_config(overrides=[*args.sets, f"simulation.substeps={s}", f"training.total_steps={args.total_steps}"])
             for s in counts}
     walls: dict[int, list[float]] = {s: [] for s in counts}
+    grids: dict[int, list[float]] = {s: [] for s in counts}
     with tempfile.TemporaryDirectory() as tmp:
         for s in counts:  # warm-up: compile this count's kernels
             train(load_config(overrides=[*args.sets, f"simulation.substeps={s}", "training.total_steps=2000",
                                          "agent.learning_starts=500", "training.eval_every=1000"]), Path(tmp) / f"warm{s}")
+            grid_seconds(cfgs[s], robots=2)
         for rep in range(args.repeats):
             for s in counts:
                 start = time.perf_counter()
                 train(cfgs[s], Path(tmp) / f"s{s}_r{rep}")
                 walls[s].append(time.perf_counter() - start)
-    base = statistics.median(walls[counts[0]])
-    table = Table(title=f"Training {args.total_steps:,} transitions with evaluations, median of {args.repeats}, same process")
-    for col in ("substeps", "training wall s", "ratio", "kernel ms, 64 robots", "kernel ms, 300 robots"):
+                grids[s].append(grid_seconds(cfgs[s]))
+    base, grid_base = statistics.median(walls[counts[0]]), statistics.median(grids[counts[0]])
+    table = Table(title=f"Training {args.total_steps:,} transitions with evaluations, and a {len(GRID_CELLS)}-cell grid "
+                        f"of 50 robots each; median of {args.repeats}, same process")
+    for col in ("substeps", "training wall s", "ratio", "grid wall s", "ratio", "kernel ms, 64 robots", "kernel ms, 300 robots"):
         table.add_column(col, justify="right")
     for s in counts:
-        wall = statistics.median(walls[s])
-        table.add_row(str(s), f"{wall:.1f}", f"{wall / base:.2f}", f"{kernel_seconds(cfgs[s], 64) * 1e3:.2f}",
-                      f"{kernel_seconds(cfgs[s], 300) * 1e3:.2f}")
+        wall, grid = statistics.median(walls[s]), statistics.median(grids[s])
+        table.add_row(str(s), f"{wall:.1f}", f"{wall / base:.2f}", f"{grid:.1f}", f"{grid / grid_base:.2f}",
+                      f"{kernel_seconds(cfgs[s], 64) * 1e3:.2f}", f"{kernel_seconds(cfgs[s], 300) * 1e3:.2f}")
     Console(width=120).print(table)
 
 
