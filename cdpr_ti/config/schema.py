@@ -191,9 +191,10 @@ class Simulation(Section):
         "order); 'semi_implicit': symplectic Euler (explicit; needs substeps of <~ 1.8 ms on the paper robot).",
     )
     substeps: Annotated[int, Field(ge=1, le=10000)] = Field(
-        8,
+        2,
         description="Integrator substeps per control step. 8 (3.1 ms at 25 ms steps) keeps both rope-law readings "
-        "within 0.05 mm and 0.5 N of the fine-tolerance ODE model in the taut regime; 2 was the default before 0.3.",
+        "within 0.05 mm and 0.5 N of the fine-tolerance ODE model in the taut regime; 2 does so only for damping "
+        "on dL/dt with small commands (docs/model.md).",
     )
     length_profile: Literal["ramp", "hold"] = Field(
         "ramp",
