@@ -24,11 +24,10 @@ from rich.console import Console
 from rich.table import Table
 
 from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
-from cdpr_ti.apps.robustness import drive_cells
+from cdpr_ti.apps.robustness import CORNER_AXES, drive_cells
 from cdpr_ti.config import load_config
 
-CORNERS = [dict(reading=r, damping=c, stiffness=k, sensors="none", delay=d)
-           for r in ("geometric", "elongation") for c in (100.0, 1000.0) for k in (1.0e4, 2.0e4) for d in (0, 2)]
+CORNERS = CORNER_AXES.cells()
 
 
 def loop_gain(gain: float, cell: dict, control_period: float) -> float:

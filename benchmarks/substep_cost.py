@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
-from cdpr_ti.apps.robustness import drive_cells
+from cdpr_ti.apps.robustness import CORNER_AXES, drive_cells
 from cdpr_ti.apps.train import train
 from cdpr_ti.config import load_config
 from cdpr_ti.envs.robots import make_sim
@@ -40,8 +40,7 @@ def kernel_seconds(cfg, robots: int, calls: int = 200) -> float:
     return (time.perf_counter() - start) / calls
 
 
-GRID_CELLS = [dict(reading=r, damping=c, stiffness=k, sensors="none", delay=d)
-              for r in ("geometric", "elongation") for c in (100.0, 1000.0) for k in (1.0e4, 2.0e4) for d in (0, 2)]
+GRID_CELLS = CORNER_AXES.cells()
 
 
 def grid_seconds(cfg, robots: int = 50) -> float:

@@ -69,7 +69,8 @@ def warn_compensator_changes(cfg: Config, agents: list) -> None:
         changes = compensator_changes(cfg, agent)
         if changes:
             err.print(f"[yellow]warning[/]: {label} is driven with another compensator than it was trained with "
-                      f"({'; '.join(changes)}); the compensator comes from the first run's config.toml or --set")
+                      f"({'; '.join(changes)}); every driver gets the compensator of the driving configuration (the "
+                      "first run's config.toml, --preset/--config, --set)")
 
 
 def load_agent(run: Path, which: str, missing_hint: str = ""):

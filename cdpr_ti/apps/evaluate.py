@@ -156,6 +156,9 @@ def group_metrics(sets: list[DriveSet], mechanism, cell: float) -> dict:
 # -- driving --------------------------------------------------------------------------------------
 
 
+DRIVING_SECTIONS = ("mechanism", "randomization", "simulation", "compensator", "evaluation")  # from the evaluation
+
+
 def agent_config(evaluation_cfg: Config, agent: Agent) -> Config:
     """The agent's own environment (observation layout, target, action bound) on the evaluation's robots."""
     ev, own = evaluation_cfg.mechanism, agent.config.mechanism
@@ -165,9 +168,6 @@ def agent_config(evaluation_cfg: Config, agent: Agent) -> Config:
             f"{ev.num_cables} ropes ({ev.dof}); evaluate it with its own configuration (no --preset/--config)"
         )
     return agent.config.model_copy(update={s: getattr(evaluation_cfg, s) for s in DRIVING_SECTIONS})
-
-
-DRIVING_SECTIONS = ("mechanism", "randomization", "simulation", "compensator", "evaluation")
 
 
 def compensator_changes(evaluation_cfg: Config, agent: Agent) -> list[str]:

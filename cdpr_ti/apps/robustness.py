@@ -71,6 +71,10 @@ class GridAxes:
                 itertools.product(self.readings, self.damping, self.stiffness, self.sensors, self.delays)]
 
 
+CORNER_AXES = GridAxes(damping=(100.0, 1000.0), stiffness=(1.0e4, 2.0e4), sensors=("none",), delays=(0, 2))
+"""The grid's 16 corner cells without sensor noise: both readings x the extreme dampings, stiffnesses and delays."""
+
+
 def cell_robots(cells: list[dict], robots: int) -> tuple[RobotPhysics, SensorSettings]:
     """Per-robot physics and sensors for ``robots`` robots per cell, cell-major (robot j of cell i at i * robots + j);
     platform mass nominal."""
