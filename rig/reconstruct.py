@@ -146,7 +146,9 @@ def reconstruct_rig(cfg: Config, agents: list[tuple[str, object]], goals: np.nda
 def _hand_over(cfg: Config, out: RigReconstruction, goals: np.ndarray, run, retrace) -> None:
     """The planner with the identified anchors toward each goal, compensator on (as in simulation)."""
     plan_cfg = cfg.identification.planner
-    settings = drive_config(make_config(cfg, overrides={"environment.episode_duration": plan_cfg.duration}), True)
+    # The plan is played as rope steps (the winch acceleration limit still holds), whatever the agents command.
+    settings = drive_config(make_config(cfg, overrides={"environment.episode_duration": plan_cfg.duration,
+                                                        "environment.action_meaning": "rope_step"}), True)
     plan = plan_to_goals(settings, out.identified.anchors[None], np.asarray(goals, dtype=float))
     actions = PlannedController(settings, plan.commands).actions
     for g, goal in enumerate(np.asarray(goals, dtype=float)):

@@ -120,3 +120,21 @@ def test_spread_goals_starts_far_and_keeps_apart():
     chosen = spread_goals(grid, 2, np.zeros(3))
     assert np.linalg.norm(chosen[0]) == pytest.approx(np.sqrt(3))  # a corner first
     np.testing.assert_allclose(chosen[1], -chosen[0])  # then the opposite corner
+
+
+def test_planned_drives_carry_out_the_same_rope_path_whatever_the_agents_command():
+    """A model-based baseline under an agent configuration whose actions are rope accelerations (the robust
+    recipe) reels the same rope, step for step, as under rope-step actions with the same winch limit."""
+    from cdpr_ti.apps.baselines import ModelBasedController
+    from cdpr_ti.apps.drive_quality import drive, drive_config
+
+    limit = {"environment.winch_acceleration": 0.3, "environment.episode_duration": 2.0}
+    steps = drive_config(make_config(CFG, overrides=limit), True)
+    accelerations = make_config(steps, overrides={"environment.action_meaning": "rope_acceleration"})
+    anchors = evaluation_anchors(steps, 3, 5)
+    target = steps.environment.target
+    by_step = drive(steps, ModelBasedController(steps, anchors, target, 0.001), anchors)
+    by_acceleration = drive(accelerations, ModelBasedController(accelerations, anchors, target, 0.001), anchors)
+    assert np.abs(by_step.rope_commands[:, -1]).max() > 0.05  # the plan moves the ropes by centimetres
+    np.testing.assert_allclose(by_acceleration.rope_commands, by_step.rope_commands, atol=1e-12)
+    assert by_step.valid.mean() > 0.9

@@ -82,7 +82,7 @@ def test_set_with_unknown_field_exits_2_naming_it():
 def test_set_with_out_of_range_value_exits_2():
     result = invoke("config", "show", "--set", "simulation.substeps=0")
     text = assert_clean_error(result)
-    assert "simulation.substeps" in text and "greater than or equal to 1" in text
+    assert "simulation.substeps" in text and "'auto' or an integer from 1 to 10000" in text
 
 
 def test_unknown_preset_exits_2():

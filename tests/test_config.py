@@ -202,8 +202,9 @@ def test_unknown_section_is_reported():
 @pytest.mark.parametrize(
     "override, field, bound",
     [
-        ("simulation.substeps=0", "simulation.substeps", "greater than or equal to 1"),
-        ("simulation.substeps=20000", "simulation.substeps", "less than or equal to 10000"),
+        ("simulation.substeps=0", "simulation.substeps", "'auto' or an integer from 1 to 10000"),
+        ("simulation.substeps=20000", "simulation.substeps", "'auto' or an integer from 1 to 10000"),
+        ("simulation.substeps=fast", "simulation.substeps", "'auto' or an integer from 1 to 10000"),
         ("mechanism.mass=-1", "mechanism.mass", "greater than 0"),
         ("environment.control_period=0", "environment.control_period", "greater than 0"),
         ("mechanism.rope_damping=-5", "mechanism.rope_damping", "greater than or equal to 0"),
@@ -393,4 +394,4 @@ def test_config_assignment_is_validated():
     cfg = load_config()
     with pytest.raises(ValidationError):
         cfg.simulation.substeps = 0
-    assert cfg.simulation.substeps == 2
+    assert cfg.simulation.substeps == "auto"

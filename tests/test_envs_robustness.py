@@ -10,9 +10,10 @@ from cdpr_ti import load_config
 from cdpr_ti.apps.baselines import ModelBasedController
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, tiled
-from cdpr_ti.envs.robots import RobotSampler, draw_anchors, make_sim
+from cdpr_ti.envs.robots import RobotSampler, draw_anchors, make_sim, resolved_substeps
 from cdpr_ti.envs.sensors import SensorSettings
 from cdpr_ti.envs.task import DriveTask, compensator_command
+from cdpr_ti.sim.model import RobotPhysics
 
 RANDOM_PHYSICS = {
     "randomization.physics.stiffness": [5e3, 2e4], "randomization.physics.damping": [100.0, 1000.0],
@@ -66,6 +67,33 @@ def test_randomized_robots_rest_at_pos0_and_get_new_physics_each_episode():
     task.reset(np.arange(16) < 8)
     after = task.sim.physics.stiffness
     assert (after[:8] != before[:8]).all() and (after[8:] == before[8:]).all()
+
+
+@pytest.mark.parametrize("overrides, substeps", [
+    ({}, 2),  # Table 1: damping on dL/dt, c = 1000 N s/m
+    ({"randomization.physics.stiffness": [5e3, 2e4]}, 2),
+    ({"mechanism.rope_damping": 400.0}, 2),  # c / k = 40 ms: 0.26 N off at 2 substeps
+    ({"mechanism.rope_damping": 300.0}, 8),  # 30 ms: 0.36 N (at k = 2e4, c = 570: 0.54 N)
+    ({"mechanism.rope_damping": 300.0, "mechanism.rope_stiffness": 5e3}, 2),
+    ({"mechanism.rope_damping": 100.0}, 8),
+    ({"randomization.physics.stiffness": [5e3, 3e4]}, 8),
+    ({"simulation.damping_rate": "elongation"}, 8),
+    ({"randomization.physics.total_rate_share": 0.5}, 8),
+    ({"randomization.physics.damping": [100.0, 1000.0]}, 8),
+    ({"simulation.damping_rate": "elongation", "simulation.substeps": 3}, 3),  # a number is taken as given
+])
+def test_auto_substeps_are_the_accurate_count_for_every_robot_a_simulation_may_hold(overrides, substeps):
+    cfg = load_config(preset="paper", overrides=overrides)
+    assert make_sim(cfg, 4).model.substeps == substeps
+
+
+def test_auto_substeps_follow_the_given_robots_physics(paper):
+    """The robustness grid hands its cells' physics to one simulation: one elongation-law robot makes it 8."""
+    anchors = draw_anchors(paper, np.random.default_rng(0), 2)
+    physics = RobotPhysics(np.full(2, 1e4), np.full(2, 1000.0), np.ones(2), np.array([False, True]))
+    assert make_sim(paper, 2, anchors=anchors).model.substeps == 2
+    assert resolved_substeps(paper, physics) == 8
+    assert make_sim(paper, 2, anchors=anchors, physics=physics).model.substeps == 8
 
 
 def _free_config(paper):

@@ -43,11 +43,12 @@ def test_pretension_balances_gravity_within_the_margin(paper):
     np.testing.assert_allclose(force, np.tile([0, 0, mech.mass * 9.81], (64, 1)), atol=1e-8)
 
 
-@pytest.mark.parametrize("reading, damping, commands, substeps", [
+@pytest.mark.parametrize("reading, damping, commands, auto_substeps", [
     ("geometric", 1000.0, "random 0.2 mm", 2),
-    # At the default 2 substeps only the case above meets the goal (benchmarks/rope_law_accuracy.py, these robots):
-    # damping on the total rate turns each step in winch speed into a step in tension (up to c * 16 mm/s = 16 N
-    # for 0.2 mm commands) and a ~1.5 ms transient: 1.16 N off at 2 substeps, 0.50 N at 4, 0.19 N at 8.
+    # At 2 substeps only damping on dL/dt with c >= 300 N s/m meets the goal (benchmarks/rope_law_accuracy.py, these
+    # robots), so 'auto' takes 8 for the rest: damping on the total rate turns each step in winch speed into a step
+    # in tension (up to c * 16 mm/s = 16 N for 0.2 mm commands) and a ~1.5 ms transient: 1.16 N off at 2 substeps,
+    # 0.50 N at 4, 0.19 N at 8.
     pytest.param("elongation", 1000.0, "random 0.2 mm", 8, marks=pytest.mark.slow),
     pytest.param("elongation", 1000.0, "line 3 mm", 8, marks=pytest.mark.slow),
     # Under damping on dL/dt with c = 1000 N s/m a 3 mm/step (0.12 m/s) drive slackens the shortening ropes
@@ -56,11 +57,12 @@ def test_pretension_balances_gravity_within_the_margin(paper):
     pytest.param("geometric", 100.0, "line 3 mm", 8, marks=pytest.mark.slow),
     pytest.param("elongation", 100.0, "line 3 mm", 8, marks=pytest.mark.slow),
 ])
-def test_both_rope_law_readings_match_the_fine_tolerance_ode_reference(paper, reading, damping, commands, substeps):
-    """ROS2 with ramped rope commands within 0.05 mm and 0.5 N of the independent ODE model on 8 random robots
-    (d_rnd = 0.5 m) over 40 steps of 25 ms, in the taut regime."""
-    cfg = load_config(preset="paper", overrides={"simulation.damping_rate": reading, "mechanism.rope_damping": damping,
-                                                 "simulation.substeps": substeps})
+def test_both_rope_law_readings_match_the_fine_tolerance_ode_reference(paper, reading, damping, commands,
+                                                                       auto_substeps):
+    """At the default substeps ('auto'), ROS2 with ramped rope commands within 0.05 mm and 0.5 N of the independent
+    ODE model on 8 random robots (d_rnd = 0.5 m) over 40 steps of 25 ms, in the taut regime."""
+    cfg = load_config(preset="paper", overrides={"simulation.damping_rate": reading, "mechanism.rope_damping": damping})
+    assert cfg.simulation.substeps == "auto"
     rng = np.random.default_rng(7)
     drawn = draw_anchors(cfg, rng, 40)
     anchors = drawn[pretension_for(cfg.mechanism, drawn).feasible][:8]
@@ -69,6 +71,7 @@ def test_both_rope_law_readings_match_the_fine_tolerance_ode_reference(paper, re
     else:
         actions = straight_line_commands(cfg.mechanism, anchors, 40, 3e-3)
     sim = make_sim(cfg, 8, anchors=anchors)
+    assert sim.model.substeps == auto_substeps
     positions, tensions = [], []
     for a in actions:
         sim.step(a)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdpr_ti.config import Config, make_config
-from cdpr_ti.envs.task import DriveTask, compensator_active
+from cdpr_ti.envs.task import DriveTask, action_for_step, compensator_active
 from cdpr_ti.sim.geometry import rope_lengths, tension_distribution
 
 PATH_POINTS = 21  # points on a path where the speed limit is found (interpolated between)
@@ -180,14 +180,16 @@ def plan_to_goals(cfg: Config, believed: np.ndarray, goals: np.ndarray, steps: i
 
 
 class PlannedController:
-    """Plays precomputed rope commands (R, T, n) m as normalized actions (the compensator, if on, adds to them)."""
+    """Plays precomputed rope commands (R, T, n) m as normalized rope steps (the compensator, if on, adds to them),
+    each turned into the action the task's environment.action_meaning asks for (:func:`action_for_step`)."""
 
     def __init__(self, cfg: Config, commands: np.ndarray):
         # The tension and damping terms can add a little to the speed; a step beyond the action bound is clipped.
         self.actions = np.clip(commands / cfg.environment.action_bound, -1.0, 1.0)
 
     def __call__(self, task: DriveTask, step: int) -> np.ndarray:
-        return np.broadcast_to(self.actions[:, step], (task.num_envs, self.actions.shape[2]))
+        planned = np.broadcast_to(self.actions[:, step], (task.num_envs, self.actions.shape[2]))
+        return action_for_step(task.cfg, planned, task.last_action)
 
 
 def goal_grid(cfg: Config) -> np.ndarray:

@@ -13,12 +13,21 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec6 = Annotated[list[float], Field(min_length=6, max_length=6)]
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
+
+
+def _substeps_value(value):
+    """simulation.substeps: 'auto' or an integer from 1 to 10000 (one message for both forms)."""
+    if value == "auto":
+        return value
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 10000:
+        raise ValueError(f"must be 'auto' or an integer from 1 to 10000, got {value!r}")
+    return value
 
 
 class Section(BaseModel):
@@ -190,11 +199,12 @@ class Simulation(Section):
         "factorization per substep); 'linear_implicit': one Newton step of backward Euler on velocities (first "
         "order); 'semi_implicit': symplectic Euler (explicit; needs substeps of <~ 1.8 ms on the paper robot).",
     )
-    substeps: Annotated[int, Field(ge=1, le=10000)] = Field(
-        2,
-        description="Integrator substeps per control step. 8 (3.1 ms at 25 ms steps) keeps both rope-law readings "
-        "within 0.05 mm and 0.5 N of the fine-tolerance ODE model in the taut regime; 2 does so only for damping "
-        "on dL/dt with small commands (docs/model.md).",
+    substeps: Annotated[int | Literal["auto"], BeforeValidator(_substeps_value)] = Field(
+        "auto",
+        description="Integrator substeps per control step, 1 to 10000, or 'auto': 2 where every robot damps dL/dt "
+        "and its ropes relax no faster than c / k = 40 ms (Table 1: 100 ms), else 8 (3.1 ms at 25 ms steps); "
+        "either way both rope-law readings stay within 0.05 mm and 0.5 N of the fine-tolerance ODE model in the "
+        "taut regime (docs/model.md).",
     )
     length_profile: Literal["ramp", "hold"] = Field(
         "ramp",

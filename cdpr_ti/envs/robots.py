@@ -26,8 +26,38 @@ class Robots(NamedTuple):
     physics: RobotPhysics
 
 
-def robot_model(cfg: Config) -> RobotModel:
-    """What every robot of ``cfg`` shares: platform, ropes, numerics."""
+ACCURATE_SUBSTEPS = 8  # both rope-law readings within 0.05 mm / 0.5 N of the ODE reference (docs/model.md)
+FAST_SUBSTEPS = 2  # as accurate only where the damping acts on dL/dt and the ropes relax slowly:
+FAST_RELAXATION_TIME = 0.04  # s, the least c / k (Table 1: 0.1 s); measured by benchmarks/rope_law_accuracy.py
+
+
+def resolved_substeps(cfg: Config, physics: RobotPhysics | None = None, drawn: bool = False) -> int:
+    """``simulation.substeps`` with 'auto' resolved for the robots a simulation will hold: FAST_SUBSTEPS where
+    every one of them damps dL/dt and has a rope relaxation time c / k >= FAST_RELAXATION_TIME, else
+    ACCURATE_SUBSTEPS. ``physics``: the robots installed (None: nominal ones); ``drawn``: later draws per
+    ``randomization.physics`` count too."""
+    substeps = cfg.simulation.substeps
+    if substeps != "auto":
+        return substeps
+    mech, ranges = cfg.mechanism, cfg.randomization.physics
+    if physics is None:
+        total_rate = cfg.simulation.damping_rate == "elongation"
+        relaxation = mech.rope_damping / mech.rope_stiffness
+    else:
+        total_rate = bool(physics.total_rate.any())
+        relaxation = float(np.min(physics.damping / physics.stiffness))
+    if drawn:  # the fastest-relaxing robot the ranges can draw
+        total_rate = total_rate or bool(ranges.total_rate_share)
+        low_c = mech.rope_damping if ranges.damping is None else ranges.damping[0]
+        high_k = mech.rope_stiffness if ranges.stiffness is None else ranges.stiffness[1]
+        relaxation = min(relaxation, low_c / high_k)
+    fast = not total_rate and relaxation >= FAST_RELAXATION_TIME
+    return FAST_SUBSTEPS if fast else ACCURATE_SUBSTEPS
+
+
+def robot_model(cfg: Config, substeps: int | None = None) -> RobotModel:
+    """What every robot of ``cfg`` shares: platform, ropes, numerics (``substeps``: None for
+    :func:`resolved_substeps` of nominal robots)."""
     mech, sim = cfg.mechanism, cfg.simulation
     pose0 = np.asarray(mech.initial_pose, dtype=float)
     rot0 = euler_to_matrix(pose0[3:])
@@ -45,7 +75,7 @@ def robot_model(cfg: Config) -> RobotModel:
         linear_damping=mech.platform_linear_damping,
         angular_damping=mech.platform_angular_damping,
         control_period=cfg.environment.control_period,
-        substeps=sim.substeps,
+        substeps=resolved_substeps(cfg) if substeps is None else substeps,
         integrator=sim.integrator,
         length_profile=sim.length_profile,
         damping_rate=sim.damping_rate,
@@ -164,7 +194,8 @@ def make_sim(cfg: Config, num_envs: int, anchors: np.ndarray | None = None,
     by ``sampler`` (default: one seeded with ``randomization.seed``)."""
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if anchors is not None:
+    drawn = anchors is None
+    if not drawn:
         anchors = np.asarray(anchors, dtype=float)
         expected = (num_envs, cfg.mechanism.num_cables, 3)
         if anchors.shape != expected:
@@ -173,5 +204,6 @@ def make_sim(cfg: Config, num_envs: int, anchors: np.ndarray | None = None,
     else:
         robots = (sampler or RobotSampler(cfg)).draw(num_envs)
     sim = cfg.simulation
-    return BatchSim(robot_model(cfg), *robots[:3], arch=sim.arch, precision=sim.precision, fast_math=sim.fast_math,
+    model = robot_model(cfg, resolved_substeps(cfg, robots.physics, drawn))
+    return BatchSim(model, *robots[:3], arch=sim.arch, precision=sim.precision, fast_math=sim.fast_math,
                     physics=robots.physics)

@@ -42,6 +42,17 @@ def applied_action(cfg: Config, action: np.ndarray, previous: np.ndarray) -> np.
     return previous + np.clip(action - previous, -most, most)
 
 
+def action_for_step(cfg: Config, step: np.ndarray, previous: np.ndarray) -> np.ndarray:
+    """The action that makes :func:`applied_action` carry out the normalized rope ``step`` after the ``previous``
+    one, as closely as the winch acceleration allows: how a planned rope path is driven whatever
+    environment.action_meaning says. (N, n) -> (N, n)."""
+    env = cfg.environment
+    if env.winch_acceleration is None or env.action_meaning == "rope_step":
+        return np.clip(step, -1.0, 1.0)
+    most = env.winch_acceleration * env.control_period**2 / env.action_bound
+    return np.clip((np.clip(step, -1.0, 1.0) - previous) / most, -1.0, 1.0)
+
+
 def compensator_active(cfg: Config) -> bool:
     mode = cfg.compensator.mode
     return mode == "always" or (mode == "drive" and cfg.environment.termination == "drive")
