@@ -4,8 +4,8 @@
 
 For each case (damping on dL/dt or on the total elongation rate at a damping c and stiffness k; random rope
 commands of +-0.2 mm per step or a 3 mm/step straight-line drive) the simulator at each substep count, and at
-the count ``simulation.substeps = "auto"`` picks for that physics (the "auto" column), is compared with tests/reference_ode.py
-(scipy Radau, rtol 1e-9) on the same random robots: the largest position error (mm) and tension error (N) over
+the count ``simulation.substeps = "auto"`` picks for that physics (marked "(auto)"), is compared with
+tests/reference_ode.py (scipy Radau, rtol 1e-9) on the same random robots: the largest position error (mm) and tension error (N) over
 all steps and robots, beside the issue's goal (0.05 mm, 0.5 N) and the reference's smallest tension (the check
 is meant for taut ropes). Under dL/dt damping the 3 mm/step case runs at c = 100 N s/m: at c >= 300 the shortening
 ropes go slack at that speed (c dL/dt >= 36 N exceeds their tension), so no taut regime exists to compare.
