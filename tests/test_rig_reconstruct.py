@@ -153,3 +153,23 @@ def test_a_fault_mid_session_stops_it_keeps_the_drives_and_identifies_from_them(
     assert int(drive.valid_steps[0]) == stop["period"] - 1 and drive.valid[0, : stop["period"]].all()
     assert report["identification"]["points"] > 161 and not report["hand_over"] and report["refined"] is None
     assert (session / "robot.toml").exists()
+
+
+@pytest.mark.slow
+def test_the_hand_over_plays_its_plan_as_rope_steps_under_settings_that_command_accelerations(tmp_path):
+    """Session settings of the robust recipe (the environment commands winch accelerations, limited to 0.3 m/s^2):
+    the agents keep their own environment, and the planner's hand-over still drives its plan, every point valid."""
+    from cli.main import app
+
+    runs, config = _session_inputs(tmp_path)
+    accelerating = make_config(load_config(path=config), overrides={
+        "environment.winch_acceleration": 0.3, "environment.action_meaning": "rope_acceleration"})
+    config.write_text(to_toml(accelerating))
+    result = CliRunner().invoke(app, ["reconstruct", *map(str, runs), "--twin", "--goals", "1", "--config", str(config),
+                                      "--out", str(tmp_path / "session"), "--json", str(tmp_path / "r.json")])
+    assert result.exit_code == 0, result.output
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert [d["kind"] for d in report["drives"]] == ["agent", "retrace"] * 4 + ["planner", "retrace"]
+    [row] = report["hand_over"]
+    assert row["complete"] and row["valid_fraction"] == 1.0, row
+    assert row["tracking_mm"] < 5.0, row
