@@ -19,11 +19,10 @@ from __future__ import annotations
 import argparse
 import math
 
-import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
+from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors, still_controller
 from cdpr_ti.apps.robustness import CORNER_AXES, drive_cells
 from cdpr_ti.config import load_config
 
@@ -56,8 +55,7 @@ def main() -> None:
     for gain in gains:
         cfg = drive_config(load_config(overrides={"compensator.gain": gain}), True)
         anchors = evaluation_anchors(cfg, args.robots, args.seed)
-        zero = lambda task, t: np.zeros((task.num_envs, cfg.mechanism.num_cables))  # noqa: E731
-        results[gain] = drive_cells(cfg, zero, anchors, CORNERS)
+        results[gain] = drive_cells(cfg, still_controller, anchors, CORNERS)
     period = load_config().environment.control_period
     for i, cell in enumerate(CORNERS):
         row = ["dL/dt" if cell["reading"] == "geometric" else "de/dt", f"{cell['damping']:g}", f"{cell['stiffness']:g}",

@@ -22,7 +22,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
+from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors, still_controller
 from cdpr_ti.apps.robustness import CORNER_AXES, drive_cells
 from cdpr_ti.apps.train import train
 from cdpr_ti.config import load_config
@@ -47,9 +47,8 @@ def grid_seconds(cfg, robots: int = 50) -> float:
     """Wall seconds to drive GRID_CELLS x ``robots`` robots for one episode with zero actions."""
     dcfg = drive_config(cfg)
     anchors = evaluation_anchors(dcfg, robots, 999)
-    zero = lambda task, t: np.zeros((task.num_envs, cfg.mechanism.num_cables))  # noqa: E731
     start = time.perf_counter()
-    drive_cells(dcfg, zero, anchors, GRID_CELLS)
+    drive_cells(dcfg, still_controller, anchors, GRID_CELLS)
     return time.perf_counter() - start
 
 

@@ -44,3 +44,26 @@ def test_a_drive_that_does_not_move_scores_zero_direction():
     drives = drives_of(np.stack([straight([1, 0, 0], 0.0, 200)]), [200])
     q = quality(drives, (0.4, -0.4, 0.75))
     assert q["directionality"] == 0.0 and q["progress"] == 0.0
+
+
+@pytest.mark.parametrize("meaning", ["rope_step", "rope_acceleration"])
+def test_the_still_controller_brings_the_winches_to_rest_as_fast_as_they_may(meaning):
+    from cdpr_ti.apps.drive_quality import still_controller
+    from cdpr_ti.config import load_config
+    from cdpr_ti.envs.task import DriveTask
+
+    accel, ts, bound = 0.3, 0.025, 0.003
+    cfg = load_config(overrides={"compensator.mode": "off", "environment.winch_acceleration": accel,
+                                 "environment.action_meaning": meaning})
+    task = DriveTask(cfg, 2)
+    task.reset(seed=0)
+    for _ in range(5):  # wind the winches up: 5 steps at the most they may accelerate
+        task.step(np.ones((2, 8)))
+    most = accel * ts**2 / bound  # normalized change of the rope step per step
+    np.testing.assert_allclose(task.last_action, 5 * most)
+    speeds = []
+    for k in range(8):
+        task.step(still_controller(task, k))
+        speeds.append(task.last_action[0, 0])
+    np.testing.assert_allclose(speeds[:5], [4 * most, 3 * most, 2 * most, most, 0.0], atol=1e-12)
+    np.testing.assert_allclose(speeds[5:], 0.0)

@@ -8,7 +8,7 @@ from typing import Callable
 import numpy as np
 
 from cdpr_ti.config import Config, make_config
-from cdpr_ti.envs.task import DriveTask
+from cdpr_ti.envs.task import DriveTask, action_for_step
 from cdpr_ti.envs.robots import draw_anchors
 from cdpr_ti.sim.geometry import pretension_for
 
@@ -78,6 +78,12 @@ def drive_config(cfg: Config, compensator: bool = True) -> Config:
 def policy_controller(act: Callable[[np.ndarray], np.ndarray]) -> Controller:
     """A controller from a policy: observations (N, obs_dim) -> actions (N, n)."""
     return lambda task, step: act(task.observation())
+
+
+def still_controller(task: DriveTask, step: int) -> np.ndarray:
+    """Brings the ropes to rest (at once, or as fast as environment.winch_acceleration allows) whatever
+    environment.action_meaning says; the compensator, when on, still acts."""
+    return action_for_step(task.cfg, np.zeros_like(task.last_action), task.last_action)
 
 
 def drive(cfg: Config, controller: Controller, anchors: np.ndarray, frame_yaw: float = 0.0) -> Drives:
