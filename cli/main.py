@@ -202,7 +202,8 @@ def train(
                       f"{s.get('directionality', float('nan')):.2f}", f"{s.get('progress', float('nan')):.3f}", f"{s['wall_s']:.0f}")
         if s.get("best"):
             b = s["best"]
-            table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
+            corners = f", {b['corner_cells_met']} of 16 corner cells" if "corner_cells_met" in b else ""
+            table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')}{corners})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
                           f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
     out.print(table)
 

@@ -14,7 +14,7 @@ from cdpr_ti import load_config
 from cdpr_ti import run_dir as rd
 from cdpr_ti.agent import Agent
 import cdpr_ti.apps.train as train_module
-from cdpr_ti.apps.train import TrainingDiverged, evaluate_policy, row_qualities, score, train
+from cdpr_ti.apps.train import TrainingDiverged, evaluate_policy, row_qualities, score, selection_rank, train
 from cli.main import app
 
 TINY = [
@@ -53,12 +53,12 @@ def assert_run_agrees(run):
     rows = rd.read_metrics(run / rd.METRICS_FILE)
     assert [r["steps"] for r in rows] == sorted({r["steps"] for r in rows})  # each evaluation once, in order
     summary = json.loads((run / rd.SUMMARY_FILE).read_text())
-    candidates = [(score(q, floor), r["steps"], name) for r in rows for name, q in row_qualities(r).items()]
-    best_score, best_steps, best_actor = max(candidates, key=lambda c: c[0])
+    candidates = [(selection_rank(q, cfg.training), r["steps"], name, q) for r in rows for name, q in row_qualities(r).items()]
+    _, best_steps, best_actor, best_quality = max(candidates, key=lambda c: c[0])  # the first of equals
     assert (summary["best"]["steps"], summary["best"]["actor"]) == (best_steps, best_actor)
     assert rd.load_checkpoint(run)["best"] == summary["best"]
     again = evaluate_policy(cfg, Agent.load(run, "best").act, cfg.training.eval_robots, cfg.training.eval_seed)
-    assert score(again, floor) == pytest.approx(best_score, abs=1e-9)
+    assert score(again, floor) == pytest.approx(score(best_quality, floor), abs=1e-9)
     return rows, summary
 
 
@@ -222,6 +222,39 @@ def test_best_policy_is_kept_with_its_score(tmp_path):
     best = Agent.load(tmp_path / "run", which="best")
     again = evaluate_policy(cfg, best.act, cfg.training.eval_robots, cfg.training.eval_seed)
     assert score(again, 0.6) == pytest.approx(best_score, abs=1e-9)
+
+
+@pytest.mark.slow
+def test_robust_selection_ranks_by_the_corner_cells_the_grid_measures(tmp_path):
+    """selection = 'robust': cells meeting the grid bar (the nominal one and the 16 corners) rank before the nominal
+    score; each evaluation drives its nominally best candidate in the corners, and the count recorded for the
+    kept policy is what `cdpr-ti robustness` measures for best_policy.pt on the same robots."""
+    from cdpr_ti.apps.robustness import CORNER_AXES, meets, robustness_grid
+
+    tr = load_config(overrides=["training.selection=robust"]).training
+    crawler = {"valid_fraction": 1.0, "progress": 0.45, "corner_cells_met": 12}  # 13 cells with the nominal one
+    racer = {"valid_fraction": 0.99, "progress": 0.6, "corner_cells_met": 11}  # 12 cells, better nominally
+    unscored = {"valid_fraction": 1.0, "progress": 0.7}
+    assert selection_rank(crawler, tr) > selection_rank(racer, tr) > selection_rank(unscored, tr)
+    assert score(racer, tr.best_valid_floor) > score(crawler, tr.best_valid_floor)
+    nominal = tr.model_copy(update={"selection": "nominal"})
+    assert selection_rank(unscored, nominal) > selection_rank(racer, nominal) > selection_rank(crawler, nominal)
+
+    short = ["environment.episode_duration=1.0"]  # 40 points per drive: the untrained agent keeps some valid
+    cfg = load_config(overrides=[*TINY, *short, "training.selection=robust", "training.selection_robots=3"])
+    summary = train(cfg, tmp_path / "run")
+    rows, _ = assert_run_agrees(tmp_path / "run")
+    for row in rows:
+        qualities = row_qualities(row)
+        driven = [name for name, q in qualities.items() if "corner_cells_met" in q]
+        assert driven == [max(qualities, key=lambda n: score(qualities[n], tr.best_valid_floor))]
+    grid_cfg = load_config(overrides=[*TINY, *short, "evaluation.robots=3", f"evaluation.seed={cfg.training.eval_seed}"])
+    grid = robustness_grid(grid_cfg, [("best", Agent.load(tmp_path / "run", "best"))], CORNER_AXES, baselines=False)
+    assert len(grid.rows) == 16
+    assert summary["best"]["corner_cells_met"] == sum(meets(r) for r in grid.rows)
+    mean_valid = summary["best"]["corner_mean_valid"]
+    assert mean_valid == pytest.approx(np.mean([r["valid_fraction"] for r in grid.rows]), abs=1e-12)
+    assert 0 < mean_valid < 1  # a real figure, not a default
 
 
 def test_training_is_deterministic_and_the_slow_average_follows_its_rate(tmp_path, monkeypatch):

@@ -208,6 +208,15 @@ def meets(row: dict, valid: float = 0.95, progress: float = 0.4) -> bool:
     return row["valid_fraction"] >= valid and row["progress"] >= progress
 
 
+def corner_cells(cfg: Config, act: Callable[[np.ndarray], np.ndarray], robots: int, seed: int) -> dict:
+    """``act`` (observations (N, obs_dim) -> actions (N, n)) in the 16 cells of :data:`CORNER_AXES` on ``robots``
+    robots of ``seed``, driven as the grid drives them: the cells meeting the grid bar (``corner_cells_met``) and
+    the valid fraction averaged over the cells (``corner_mean_valid``)."""
+    dcfg = drive_config(cfg)
+    rows = drive_cells(dcfg, policy_controller(act), evaluation_anchors(dcfg, robots, seed), CORNER_AXES.cells())
+    return {"corner_cells_met": sum(meets(r) for r in rows), "corner_mean_valid": float(np.mean([r["valid_fraction"] for r in rows]))}
+
+
 def summary(grid: Grid) -> dict:
     """JSON-ready: axes, robots, wall time, the rows and per driver its worst cell and the cells meeting the bar."""
     per_driver = {}

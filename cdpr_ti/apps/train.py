@@ -2,7 +2,8 @@
 
 The run directory and how it survives a kill at any point: :mod:`cdpr_ti.run_dir`. ``best_policy.pt`` is the
 best-scoring policy of all evaluations (the latest actor, the averaged target actor or a slower average of the
-actor kept for evaluation only); it is recorded in each checkpoint and written right after it.
+actor kept for evaluation only; ranked as ``training.selection`` says: :func:`selection_rank`); it is recorded in
+each checkpoint and written right after it.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 from cdpr_ti import run_dir as rd
 from cdpr_ti.agent.ddpg import DDPG, ExplorationNoise, Policy, ReplayBuffer, soft_update
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
+from cdpr_ti.apps.robustness import corner_cells, meets
 from cdpr_ti.atomic import atomic_torch_save, atomic_write_text
 from cdpr_ti.config import Config, ConfigError, make_config
 from cdpr_ti.envs.vector import CDPRVectorEnv
@@ -56,6 +58,17 @@ def score(q: dict, valid_floor: float = 0.0) -> tuple[bool, float]:
     """Rank of a policy's drive quality (higher is better): policies with at least ``valid_floor`` of their
     points valid come first; within each side, valid fraction times progress toward the target (m)."""
     return q["valid_fraction"] >= valid_floor, q["valid_fraction"] * max(q["progress"], 0.0)
+
+
+def selection_rank(q: dict, training) -> tuple:
+    """Rank of a scored candidate for best_policy.pt under ``training.selection`` (higher is better). 'nominal':
+    :func:`score`; 'robust': first the cells meeting the grid bar among the nominal one and the 16 corner cells
+    (-1 for a candidate not driven in the corners), then :func:`score`."""
+    nominal = score(q, training.best_valid_floor)
+    if training.selection == "nominal":
+        return nominal
+    cells = q["corner_cells_met"] + meets(q) if "corner_cells_met" in q else -1
+    return (cells, *nominal)
 
 
 def row_qualities(row: dict) -> dict[str, dict]:
@@ -273,15 +286,18 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             candidates = {"latest": agent.policy(), "averaged": agent.target_policy()}
             if slow_actor is not None:
                 candidates["slow_averaged"] = Policy(agent.norm, slow_actor)
+            acts = {name: (lambda o, p=p: p(torch.as_tensor(o, device=device)).cpu().numpy()) for name, p in candidates.items()}
             with torch.no_grad():
-                scored = {name: evaluate_policy(cfg, lambda o, p=p: p(torch.as_tensor(o, device=device)).cpu().numpy(),
-                                                tr.eval_robots, tr.eval_seed) for name, p in candidates.items()}
+                scored = {name: evaluate_policy(cfg, act, tr.eval_robots, tr.eval_seed) for name, act in acts.items()}
+                if tr.selection == "robust":  # the nominally best candidate of this evaluation, in the corner cells
+                    name = max(scored, key=lambda n: score(scored[n], tr.best_valid_floor))
+                    scored[name].update(corner_cells(cfg, acts[name], tr.selection_robots, tr.eval_seed))
             latest_quality = scored["latest"]
             row = {"steps": steps, "episodes": episodes, "wall_s": wall_s(),
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,
                    **{name: q for name, q in scored.items() if name != "latest"}}
             for name, q in scored.items():
-                if best is None or score(q, tr.best_valid_floor) > score(best, tr.best_valid_floor):
+                if best is None or selection_rank(q, tr) > selection_rank(best, tr):
                     best = {"steps": steps, "actor": name, **q}
                     best_policy = rd.policy_blob(candidates[name], obs_dim, act_dim, ag.hidden)  # written at the checkpoint
             rd.append_metrics(metrics_path, row)

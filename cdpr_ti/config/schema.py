@@ -402,6 +402,16 @@ class Training(Section):
         0.98, description="best_policy.pt: policies with at least this fraction of valid points rank first, then by "
         "valid fraction x progress."
     )
+    selection: Literal["nominal", "robust"] = Field(
+        "nominal", description="How best_policy.pt is chosen. 'nominal': by the drive quality at the nominal physics "
+        "(best_valid_floor, then valid fraction x progress). 'robust': each evaluation's nominally best candidate is "
+        "also driven in the robustness grid's 16 corner cells (both rope-law readings x c 100 / 1000 N s/m x k 1e4 / "
+        "2e4 N/m x observations 0 / 2 steps old); the policy meeting the grid bar (>= 95% valid, >= 0.4 m) in the "
+        "most of those cells and the nominal one wins, then as 'nominal'."
+    )
+    selection_robots: Annotated[int, Field(ge=1)] = Field(
+        50, description="Robots per corner cell under selection = 'robust' (drawn with eval_seed)."
+    )
     slow_average_tau: Annotated[float, Field(ge=0, le=1)] = Field(
         2.5e-4, description="Rate per actor update of a slow Polyak average of the actor, scored at every evaluation "
         "as a candidate for best_policy.pt and never used in the updates (0: off)."
