@@ -61,7 +61,8 @@ def score(q: dict, valid_floor: float = 0.0) -> tuple[bool, float]:
 
 
 def selection_rank(q: dict, training) -> tuple:
-    """Rank of a scored candidate for best_policy.pt under ``training.selection`` (higher is better). 'nominal':
+    """Rank of a scored candidate ``q`` (a drive-quality dict) for best_policy.pt under ``training.selection``
+    (``training``: a configuration's training section; higher is better). 'nominal':
     :func:`score`; 'robust': first the cells meeting the grid bar among the nominal one and the 16 corner cells
     (-1 for a candidate not driven in the corners), then :func:`score`."""
     nominal = score(q, training.best_valid_floor)
