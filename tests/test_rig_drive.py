@@ -142,6 +142,7 @@ def test_stop_file_stops_the_drive_and_blocks_the_next_until_reset(tmp_path):
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_drive(tmp_path, signum):
     cfg = rig_config(tmp_path)
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN where the suite runs as a background job without job control
     twin = Twin(cfg).start()
 
     def send():
@@ -159,7 +160,7 @@ def test_a_signal_stops_the_drive(tmp_path, signum):
     finally:
         twin.close()
     assert_controlled_stop(outcome, twin, "operator", signal.Signals(signum).name)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the loop's handler is gone again
+    assert signal.getsignal(signal.SIGINT) is before  # the loop's handler is gone again
 
 
 def test_an_overrunning_loop_faults_after_the_configured_overruns(tmp_path):
