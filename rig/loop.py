@@ -225,15 +225,32 @@ class RigDriver:
 
     def make_ready(self) -> None:
         """Winches in closed loop holding where they are (also in a dry run: it only never sends a setpoint),
-        lengths zeroed at Pos0: tared -> ready."""
+        lengths zeroed at Pos0, every rope carrying the platform: tared -> ready."""
         self.winches.enable()
         self.recorder.device("winches enabled (closed loop, holding)")
         self.winches.home()
         self.t_ready = time.monotonic()
         self.sent = np.zeros(self.n)
         self.recorder.device("winches homed: current lengths are d = 0")
+        loaded = self._wait_for_load()
+        self.recorder.device("ropes loaded", tensions_N=loaded.tolist(), after_s=time.monotonic() - self.t_ready)
         self.safety.to(State.READY)
         self.recorder.event("state", state="ready")
+
+    def _wait_for_load(self) -> np.ndarray:
+        """Read the tensions once a period until every one is inside [F_min, F_max] (the ropes have taken the
+        platform's load, so the first period of a drive measures a loaded robot); (n,) N. RigError after
+        rig.safety.load_timeout s."""
+        timeout = self.cfg.rig.safety.load_timeout
+        deadline = self.t_ready + timeout
+        while True:
+            tension = self.daq.read()
+            if (why := self.limits.tension_violation(tension)) is None:
+                return tension
+            if time.monotonic() > deadline:
+                raise RigError(f"the ropes did not take the load within rig.safety.load_timeout = {timeout:g} s "
+                               f"after the winches took hold: {why} (tension them at Pos0 first)")
+            time.sleep(self.period)
 
     def close(self) -> None:
         for device in (self.pose, self.daq, self.winches):

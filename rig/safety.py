@@ -90,13 +90,19 @@ class Limits:
             tracking_tolerance=safety.tracking_tolerance,
         )
 
-    def constraint_violation(self, tension: np.ndarray, pose: np.ndarray) -> str | None:
-        """Why a measured point breaks a drive constraint (the first one found), or None. tension (n,) N, pose (6,)."""
+    def tension_violation(self, tension: np.ndarray) -> str | None:
+        """Why measured tensions (n,) N leave [F_min, F_max] (the first rope found), or None."""
         for i, f in enumerate(tension):
             if f > self.tension_max:
                 return f"tension of rope {i + 1} is {f:.1f} N, above F_max = {self.tension_max:g} N"
             if f < self.tension_min:
                 return f"tension of rope {i + 1} is {f:.1f} N, below F_min = {self.tension_min:g} N"
+        return None
+
+    def constraint_violation(self, tension: np.ndarray, pose: np.ndarray) -> str | None:
+        """Why a measured point breaks a drive constraint (the first one found), or None. tension (n,) N, pose (6,)."""
+        if (why := self.tension_violation(tension)) is not None:
+            return why
         offset = np.asarray(pose, dtype=float) - self.pose0
         for j in self.axes:
             if abs(offset[j]) > self.pose_bounds[j]:

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 from conftest import fixed_policy
-from test_rig_loop import N, ZeroPolicy, drive_twin, rig_config
+from test_rig_loop import N, PAPER, ZeroPolicy, drive_twin, rig_config
 from typer.testing import CliRunner
 
 from cdpr_ti.agent.policy import CONFIG_FILE, POLICY_FILE, Agent
@@ -173,6 +173,27 @@ def test_an_overrunning_loop_faults_after_the_configured_overruns(tmp_path):
     outcome, _ = drive_twin(cfg, SlowPolicy(), tmp_path / "run")
     assert_controlled_stop(outcome, None, "overrun", "2 periods in a row")
     assert outcome.result.skipped >= 2 * 2
+
+
+def test_a_drive_starts_only_once_every_rope_carries_the_platform(tmp_path):
+    """Load cells that answer late (0.15 s, six periods): right after the winches take hold they still read the
+    unloaded ropes. The rig waits for the load before its first period instead of stopping on a slack rope there."""
+    cfg = rig_config(tmp_path, **{"rig.twin.tension_latency": 0.15, "environment.episode_duration": 0.25})
+    outcome, _ = drive_twin(cfg, ZeroPolicy(), tmp_path / "run")
+    assert outcome.result.fault is None and outcome.result.state is State.HOLDING, outcome.result.fault
+    tensions = outcome.result.drives.tensions[0]
+    assert (tensions >= PAPER.mechanism.tension_min).all() and (tensions <= PAPER.mechanism.tension_max).all()
+    loaded = [json.loads(line) for line in (outcome.folder / "devices.jsonl").read_text().splitlines()
+              if '"ropes loaded"' in line]
+    assert len(loaded) == 1 and loaded[0]["after_s"] >= 0.15
+
+
+def test_ropes_that_never_take_the_load_keep_the_rig_from_driving(tmp_path):
+    cfg = rig_config(tmp_path, **{"rig.twin.tension_latency": 0.6, "rig.safety.load_timeout": 0.2})
+    with pytest.raises(RigError, match=r"rig.safety.load_timeout = 0.2 s .*below F_min"):
+        drive_twin(cfg, ZeroPolicy(), tmp_path / "run")
+    assert not (tmp_path / "run" / TRAJECTORY).exists()  # nothing was driven
+    assert "did not take the load" in (tmp_path / "run" / EVENTS).read_text()
 
 
 # -- the command line ---------------------------------------------------------------------------------

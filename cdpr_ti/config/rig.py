@@ -53,6 +53,10 @@ class RigSafety(Section):
     tracking_tolerance: Positive = Field(
         0.005, description="Stop when a winch's encoder is farther than this from its previous setpoint, m."
     )
+    load_timeout: Positive = Field(
+        1.0, description="After the winches take hold at Pos0, wait at most this long for every tension to read "
+        "inside the tension limits (the ropes carry the platform) before the rig is ready to drive, s."
+    )
     stop_file: str = Field("rig.stop", description="`cdpr-ti rig stop` creates this file; a drive that sees it stops.")
     latch_file: str = Field(
         "rig.fault", description="A fault is latched in this file (JSON: reason, time, run); no drive starts while it "
