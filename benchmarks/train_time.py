@@ -1,10 +1,11 @@
 """Wall time and environment steps for agents to reach the drive-quality goal, per target and seed, beside the paper's.
 
     python benchmarks/train_time.py [--targets paper | x,y,z;x,y,z] [--seeds 0,1,2] [--total-steps N]
-                                    [--grid] [--no-anchor-comparison] [--set KEY=VALUE ...] [--json FILE]
+                                    [--grid] [--no-anchor-comparison] [--preset NAME] [--set KEY=VALUE ...]
+                                    [--json FILE]
     python benchmarks/train_time.py --summarize FILE [FILE ...]
 
-Trains one agent per target and seed with the default configuration (plus any --set) and reads its evaluation
+Trains one agent per target and seed with the default configuration (or --preset, e.g. robust; plus any --set) and reads its evaluation
 rows (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator): the
 first row whose latest, averaged or slow-averaged actor meets the goal (valid points >= 98%, directionality
 >= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best
@@ -57,8 +58,8 @@ def goal_quality(row: dict) -> dict | None:
     return next((q for q in row_qualities(row).values() if meets_goal(q)), None)
 
 
-def run_one(overrides: list[str], run_dir: Path) -> dict:
-    cfg = load_config(overrides=overrides)
+def run_one(overrides: list[str], run_dir: Path, preset: str | None = None) -> dict:
+    cfg = load_config(preset=preset, overrides=overrides)
     start = time.perf_counter()
     summary = train(cfg, run_dir)
     wall = time.perf_counter() - start
@@ -163,6 +164,7 @@ def main() -> None:
     parser.add_argument("--grid", action="store_true", help="also drive each chosen policy on the robustness grid")
     parser.add_argument("--total-steps", type=int, default=None, help="transitions (default: training.total_steps)")
     parser.add_argument("--no-anchor-comparison", action="store_true")
+    parser.add_argument("--preset", default=None, help="start from this shipped preset (default: paper)")
     parser.add_argument("--set", dest="sets", action="append", default=[], help="config override KEY=VALUE")
     parser.add_argument("--out", type=Path, default=None, help="keep the run directories here (default: a temp dir)")
     parser.add_argument("--json", type=Path, default=None, help="write the finished runs' figures here after each run")
@@ -185,7 +187,7 @@ def main() -> None:
                 sets = [*args.sets, f"environment.target={list(target)}", f"training.seed={seed}"]
                 if args.total_steps:
                     sets.append(f"training.total_steps={args.total_steps}")
-                res = run_one(sets, base / f"target_{'_'.join(f'{v:g}' for v in target)}_seed{seed}")
+                res = run_one(sets, base / f"target_{'_'.join(f'{v:g}' for v in target)}_seed{seed}", args.preset)
                 if args.grid:
                     res["grid"] = grid_figures(res["cfg"], res["agent"])
                 results.setdefault(target, {})[seed] = res
@@ -199,7 +201,7 @@ def main() -> None:
     overrides = [*args.sets, f"environment.target={target}", f"training.seed={seeds[0]}"]
     if args.total_steps:
         overrides.append(f"training.total_steps={args.total_steps}")
-    default = run_one(overrides, base / "default")
+    default = run_one(overrides, base / "default", args.preset)
     cfg = default["cfg"]
     tr = cfg.training
     console.print(f"[bold]target {tuple(target)}[/]: {tr.total_steps:,} transitions, {tr.num_envs} robots per step, "
@@ -223,7 +225,7 @@ def main() -> None:
     if args.no_anchor_comparison:
         return
     other = "fixed" if tr.anchors == "per_episode" else "per_episode"
-    alt = run_one([*overrides, f"training.anchors={other!r}", f"training.total_steps={tr.total_steps}"], base / other)
+    alt = run_one([*overrides, f"training.anchors={other!r}", f"training.total_steps={tr.total_steps}"], base / other, args.preset)
     table = Table(title=f"anchors: same budget ({tr.total_steps:,} transitions), same process")
     for col in ("training.anchors", "wall s", "goal reached at", "best (eval seed)", "held-out (seed 999)"):
         table.add_column(col)

@@ -37,8 +37,26 @@ def test_presets_load(name, dof, ropes):
     assert len(cfg.mechanism.attachments) == ropes
 
 
-def test_preset_list_is_the_three_shipped_ones():
-    assert set(PRESETS) == {"paper", "alt8", "planar4"}
+def test_preset_list_is_the_shipped_ones():
+    assert set(PRESETS) == {"paper", "alt8", "planar4", "robust"}
+
+
+def test_robust_preset_is_the_paper_robot_with_the_robust_recipe_as_measured():
+    """The recipe of docs/robustness.md's twelve-agent table, spelled out as the trainings there were run."""
+    recipe = ["environment.observation.history=2", "environment.winch_acceleration=0.3",
+              "environment.action_meaning=rope_acceleration", "randomization.sensors.pose_delay=[0,2]",
+              "randomization.sensors.tension_delay=[0,2]", "randomization.sensors.pose_noise_mm=[0,1]",
+              "randomization.sensors.pose_noise_deg=[0,0.1]", "randomization.sensors.tension_noise=[0,0.5]",
+              "compensator.gain=3e-5", "randomization.physics.stiffness=[5000,20000]", "training.selection=robust",
+              "training.total_steps=1000000"]
+    assert load_config(preset="robust").model_dump() == load_config(preset="paper", overrides=recipe).model_dump()
+
+
+def test_a_file_may_start_from_a_preset_that_starts_from_another(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('preset = "robust"\n[training]\nseed = 3\n')
+    cfg = load_config(path=path)
+    assert cfg.training.seed == 3 and cfg.training.selection == "robust" and cfg.mechanism.mass == 6.0
 
 
 def test_default_preset_is_paper():

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ValidationError
 
 from cdpr_ti.config.schema import Config
 
-PRESETS = ("paper", "alt8", "planar4")
+PRESETS = ("paper", "alt8", "planar4", "robust")
 
 
 class ConfigError(ValueError):
@@ -28,11 +28,13 @@ class ConfigError(ValueError):
 
 
 def preset_dict(name: str) -> dict[str, Any]:
-    """The raw TOML table of a shipped preset."""
+    """The raw TOML table of a shipped preset (merged onto the preset it names as its own ``preset``, if any)."""
     if name not in PRESETS:
         raise ConfigError([("preset", f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")])
     text = resources.files("cdpr_ti.config").joinpath("presets", f"{name}.toml").read_text()
-    return tomllib.loads(text)
+    data = tomllib.loads(text)
+    base = data.pop("preset", None)
+    return data if base is None else _merge(preset_dict(base), data)
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
