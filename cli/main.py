@@ -103,6 +103,17 @@ def parse_target(text: str) -> list[float]:
     return values
 
 
+def parse_seeds(text: str) -> list[int]:
+    """'0,1,2' -> [0, 1, 2]; a clear error naming --seeds otherwise."""
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values or len(set(values)) != len(values) or min(values) < 0:
+        fail([("--seeds", f"must be distinct non-negative integers separated by commas (e.g. 0,1,2), got {text!r}")])
+    return values
+
+
 @app.command()
 def train(
     preset: PresetOpt = None,
@@ -110,22 +121,27 @@ def train(
     set_: SetOpt = None,
     target: Annotated[Optional[str], typer.Option(help="Target position x,y,z in m (default: environment.target).")] = None,
     targets: Annotated[Optional[str], typer.Option(help="'paper': train the paper's four agents, one run each.")] = None,
+    seeds: Annotated[Optional[str], typer.Option(help="Training seeds, e.g. 0,1,2: one run per seed (DIR/seed_N) and, "
+                                                 "per target, the run to keep (ranked as training.selection ranks policies).")] = None,
     run_dir: Annotated[Optional[Path], typer.Option("--run-dir", "-o", help="Output folder (default: runs/<name>).")] = None,
     resume: Annotated[Optional[Path], typer.Option(help="Continue the interrupted run in this folder.")] = None,
 ):
     """Train DDPG agents against the batched simulator; writes a run directory per agent.
 
     --resume DIR goes on from DIR's last checkpoint with DIR's config.toml (a run killed before its first
-    checkpoint starts over); --set training.total_steps=N extends it, nothing else may change."""
+    checkpoint starts over); --set training.total_steps=N extends it, nothing else may change. With several
+    --seeds the table names, per target, the run whose best policy ranks first (under training.selection =
+    'robust': the most corner cells met), which training seeds decide more than any setting."""
     import time as _time
 
     from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
-    from cdpr_ti.apps.train import PAPER_TARGETS, TrainingDiverged, training_device
+    from cdpr_ti.apps.train import PAPER_TARGETS, TrainingDiverged, selection_rank, training_device
     from cdpr_ti.apps.train import train as run_training
     from cdpr_ti.run_dir import has_checkpoint
 
     if resume is not None:
-        given = {"--preset": preset, "--config": config, "--target": target, "--targets": targets, "--run-dir": run_dir}
+        given = {"--preset": preset, "--config": config, "--target": target, "--targets": targets, "--seeds": seeds,
+                 "--run-dir": run_dir}
         for option, value in given.items():
             if value is not None:
                 fail([(option, "cannot be combined with --resume: a resumed run keeps its own config.toml and folder "
@@ -144,15 +160,19 @@ def train(
         if targets not in (None, "paper"):
             fail([("--targets", f"only 'paper' is known, got {targets!r}")])
         goals = [list(t) for t in PAPER_TARGETS] if targets == "paper" else [parse_target(target) if target else cfg.environment.target]
+        seed_list = parse_seeds(seeds) if seeds is not None else [None]
         base = run_dir or Path("runs") / _time.strftime("%Y%m%d-%H%M%S")
         jobs = []
         for goal in goals:
-            try:
-                job_cfg = load_config(preset=preset, path=config, overrides=[*(set_ or []), f"environment.target={goal}"])
-            except ConfigError as e:
-                fail(e.problems)
-            name = "target_" + "_".join(f"{g:+.2f}" for g in goal)
-            jobs.append((job_cfg, base / name if len(goals) > 1 else base))
+            for seed in seed_list:
+                extra = [f"environment.target={goal}"] + ([] if seed is None else [f"training.seed={seed}"])
+                try:
+                    job_cfg = load_config(preset=preset, path=config, overrides=[*(set_ or []), *extra])
+                except ConfigError as e:
+                    fail(e.problems)
+                parts = (["target_" + "_".join(f"{g:+.2f}" for g in goal)] if len(goals) > 1 else []) + (
+                    [f"seed_{seed}"] if len(seed_list) > 1 else [])
+                jobs.append((job_cfg, base.joinpath(*parts)))
     for job_cfg, _ in jobs:
         try:
             training_device(job_cfg)
@@ -206,6 +226,14 @@ def train(
             table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')}{corners})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
                           f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
     out.print(table)
+    by_target: dict[tuple, list] = {}
+    for (job_cfg, _), (folder, s) in zip(jobs, summaries):
+        if s.get("best"):
+            by_target.setdefault(tuple(job_cfg.environment.target), []).append((selection_rank(s["best"], job_cfg.training), folder))
+    for goal, ranked in by_target.items():
+        if len(ranked) > 1:
+            out.print(f"target {goal}: keep {max(ranked, key=lambda r: r[0])[1]} (of {len(ranked)} seeds; its best "
+                      f"policy ranks first under training.selection = {jobs[0][0].training.selection!r})")
 
 
 def _range(lo: float, hi: float) -> str:

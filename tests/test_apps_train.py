@@ -160,9 +160,29 @@ def test_train_command_writes_a_run_and_reports(tmp_path):
     assert agent.act(np.zeros(agent.policy.norm.mean.shape[0])).shape == (8,)
 
 
+def test_train_command_with_several_seeds_trains_each_and_names_the_run_to_keep(tmp_path):
+    args = ["train", "--seeds", "3,5", "-o", str(tmp_path / "r")]
+    for item in [*TINY, "training.total_steps=2048", "training.eval_every=1024", "training.checkpoint_every=1024",
+                 "agent.learning_starts=512", "environment.episode_duration=1.0", "training.selection=robust",
+                 "training.selection_robots=1"]:
+        args += ["--set", item]
+    result = invoke(*args)
+    assert result.exit_code == 0, result.output
+    bests = {}
+    for seed in (3, 5):
+        run = tmp_path / "r" / f"seed_{seed}"
+        assert load_config(path=run / "config.toml").training.seed == seed
+        bests[run] = json.loads((run / "summary.json").read_text())["best"]
+        assert "corner_cells_met" in bests[run]
+    training = load_config(overrides=["training.selection=robust"]).training
+    kept = max(bests, key=lambda run: selection_rank(bests[run], training))
+    assert f"keep {kept} (of 2 seeds" in " ".join(result.stdout.split())
+
+
 @pytest.mark.parametrize(
     "args, field",
-    [(["--target", "1,2"], "--target"), (["--resume", "/nonexistent/run"], "--resume"), (["--targets", "all"], "--targets")],
+    [(["--target", "1,2"], "--target"), (["--resume", "/nonexistent/run"], "--resume"), (["--targets", "all"], "--targets"),
+     (["--seeds", "0,x"], "--seeds"), (["--seeds", "1,1"], "--seeds"), (["--resume", "/tmp", "--seeds", "0,1"], "--seeds")],
 )
 def test_train_command_rejects_bad_input_clearly(args, field):
     result = CliRunner().invoke(app, ["train", *args])
