@@ -131,7 +131,7 @@ def train(
     --resume DIR goes on from DIR's last checkpoint with DIR's config.toml (a run killed before its first
     checkpoint starts over); --set training.total_steps=N extends it, nothing else may change. With several
     --seeds the table names, per target, the run whose best policy ranks first (under training.selection =
-    'robust': the most corner cells met), which training seeds decide more than any setting."""
+    'robust': the most corner cells met): the training seed often decides more than any setting."""
     import time as _time
 
     from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
