@@ -135,7 +135,7 @@ def train(
     import time as _time
 
     from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
-    from cdpr_ti.apps.train import PAPER_TARGETS, TrainingDiverged, selection_rank, training_device
+    from cdpr_ti.apps.train import PAPER_TARGETS, TrainingDiverged, run_to_keep, training_device
     from cdpr_ti.apps.train import train as run_training
     from cdpr_ti.run_dir import has_checkpoint
 
@@ -226,14 +226,15 @@ def train(
             table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')}{corners})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
                           f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
     out.print(table)
-    by_target: dict[tuple, list] = {}
+    by_target: dict[tuple, dict] = {}
     for (job_cfg, _), (folder, s) in zip(jobs, summaries):
         if s.get("best"):
-            by_target.setdefault(tuple(job_cfg.environment.target), []).append((selection_rank(s["best"], job_cfg.training), folder))
-    for goal, ranked in by_target.items():
-        if len(ranked) > 1:
-            out.print(f"target {goal}: keep {max(ranked, key=lambda r: r[0])[1]} (of {len(ranked)} seeds; its best "
-                      f"policy ranks first under training.selection = {jobs[0][0].training.selection!r})")
+            by_target.setdefault(tuple(job_cfg.environment.target), {})[folder] = s["best"]
+    training = jobs[0][0].training  # one configuration but for target and seed
+    for goal, bests in by_target.items():
+        if len(bests) > 1:
+            out.print(f"target {goal}: keep {run_to_keep(bests, training)} (of {len(bests)} seeds; its best "
+                      f"policy ranks first under training.selection = {training.selection!r})")
 
 
 def _range(lo: float, hi: float) -> str:

@@ -72,6 +72,12 @@ def selection_rank(q: dict, training) -> tuple:
     return (cells, *nominal)
 
 
+def run_to_keep(bests: dict, training) -> object:
+    """Of several runs of one target (``bests``: run -> its summary's ``best`` dict), the one whose best policy
+    ranks first under :func:`selection_rank`: the rule each run used to choose its own best_policy.pt."""
+    return max(bests, key=lambda run: selection_rank(bests[run], training))
+
+
 def row_qualities(row: dict) -> dict[str, dict]:
     """The drive quality of each policy a metrics.jsonl row scored, in scoring order: the row itself holds the
     latest actor's, ``averaged`` and ``slow_averaged`` the two averages' (when present)."""
