@@ -105,10 +105,15 @@ def test_lost_pose_goes_stale_and_stops(tmp_path):
     outcome, twin = drive_with_fault(tmp_path, "pose_lost")
     result = outcome.result
     assert_controlled_stop(outcome, None, "stale", "pose is stale")
-    # Stale means older than rig.safety.stale_periods (4 here): the stop comes that many periods after the last
-    # sample, or one more.
+    # Stale means older than rig.safety.stale_periods (4 here). The stop comes at the first period whose pose is
+    # that old, by the ages the loop logged: a twin starved of CPU may have served its last pose before the loss
+    # was injected, so the injection time only bounds the stop from above (that many periods after it, or one more).
+    limit = 4 * PERIOD
+    ages = [json.loads(line)["pose_age"] for line in (outcome.folder / PERIODS).read_text().splitlines()]
+    assert len(ages) == result.fault.period + 1
+    assert ages[-1] > limit and max(ages[:-1]) <= limit, ages
     lost_period = int(np.ceil((twin.fault_injected_at - result.t0) / PERIOD))
-    assert 3 <= result.fault.period - lost_period <= 5
+    assert result.fault.period - lost_period <= 5
 
 
 def test_stop_file_stops_the_drive_and_blocks_the_next_until_reset(tmp_path):
