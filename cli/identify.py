@@ -114,12 +114,15 @@ def identify(
                                                       "or whose group is this (repeatable).")] = None,
     add_noise: Annotated[bool, typer.Option("--add-noise", help="Add identification.noise to the drives first "
                                             "(simulated drives).")] = False,
+    rope_model: Annotated[bool, typer.Option("--rope-model", help="Also identify the rope law and damping: fit "
+                                             "under each of identification.rope_model, keep the lowest fit cost.")] = False,
     set_: SetOpt = None,
 ):
     """Identify anchors and rope offsets by least squares from drives; a table, warnings and a robot TOML."""
     from cdpr_ti.apps.identify import (
         error_stats,
         identify_robot,
+        identify_rope_model,
         mechanism_toml,
         robot_drives,
     )
@@ -134,33 +137,42 @@ def identify(
     if add_noise:
         sets = [(m, noisy(d, cfg.identification.noise, seed=cfg.identification.noise.seed + k)) for k, (m, d) in enumerate(sets)]
     robots = [robot] if robot is not None else list(range(count))
-    results = []
+    results, searches = [], {}
     with progress_bar("identify", transient=True) as bar:
         task = bar.add_task("identify", total=len(robots), info="")
-        for r in robots:
+        for j, r in enumerate(robots):
             own, truth, notes = robot_drives(sets, r)
             if not own or all(int(d.valid_steps[0]) == 0 for d in own):
                 results.append((r, None, notes + ["no valid points"]))
+            elif rope_model:
+                searches[r] = identify_rope_model(cfg, own, truth, on_fit=lambda done, total, j=j: bar.update(
+                    task, completed=j + done / total, info=f"robot {r}: rope model {done}/{total}"))
+                results.append((r, searches[r].best.result, notes))
             else:
                 results.append((r, identify_robot(cfg, own, truth), notes))
-            bar.update(task, advance=1, info=f"robot {r}")
+            bar.update(task, completed=j + 1, info=f"robot {r}")
     source = ", ".join(p.name for p in drives)
     if len(robots) == 1:
         r, result, notes = results[0]
         if result is None:
             fail([("DRIVES", f"robot {r} has no valid points to identify from")])
+        if r in searches:
+            _print_rope_models(searches[r], f"Rope models fitted to robot {r}")
         _print_result(result, notes, f"Identified robot {r} from {len(robot_drives(sets, r)[0])} drives ({escape(source)})")
     else:
         t = Table(title=f"Identified {len(robots)} robots from {escape(source)}", title_justify="left")
-        for col in ("robot", "points", "resid mm", "sigma", "max std mm", "max error mm", "warnings"):
+        cols = ["robot", "points", "resid mm", "sigma", "max std mm", "max error mm", "warnings"]
+        for col in cols[:4] + (["rope law", "c N s/m", "fit cost"] if rope_model else []) + cols[4:]:
             t.add_column(col, justify="right")
         for r, res, notes in results:
             if res is None:
-                t.add_row(str(r), "0", "", "", "", "", "no valid points")
+                t.add_row(str(r), "0", *[""] * (len(t.columns) - 3), "no valid points")
                 continue
             e = res.anchor_error
-            t.add_row(str(r), str(res.points), f"{res.kinematic_rms * 1e3:.3f}", f"{res.residual_sigma:.2f}",
-                      f"{res.anchor_std.max() * 1e3:.2f}", "" if e is None else f"{e.max() * 1e3:.2f}", str(len(res.warnings)))
+            law = ([searches[r].best.law, f"{searches[r].best.damping:.0f}", f"{res.fit_cost:.3f}"] if rope_model else [])
+            t.add_row(str(r), str(res.points), f"{res.kinematic_rms * 1e3:.3f}", f"{res.residual_sigma:.2f}", *law,
+                      f"{res.anchor_std.max() * 1e3:.2f}", "" if e is None else f"{e.max() * 1e3:.2f}",
+                      str(len(res.warnings) + (len(searches[r].warnings) if rope_model else 0)))
         out.print(t)
     _print_stats(error_stats([res for _, res, _ in results if res is not None]), "Anchor position error vs the true anchors")
     if output:
@@ -168,8 +180,27 @@ def identify(
             if res is None:
                 continue
             path = output if len(robots) == 1 else output.with_name(f"{output.stem}_{r}{output.suffix or '.toml'}")
-            atomic_write_bytes(path, mechanism_toml(cfg, res, f"{source}, robot {r}").encode())
+            fitted = searches[r].cfg if r in searches else cfg
+            atomic_write_bytes(path, mechanism_toml(fitted, res, f"{source}, robot {r}", rope_law=r in searches).encode())
             out.print(f"wrote {escape(str(path))}  (use it with --config {escape(str(path))})")
+
+
+def _print_rope_models(search, title: str) -> None:
+    """One row per rope model tried: law, damping, fit cost (the lowest wins), residuals, anchor error if known."""
+    t = Table(title=title, title_justify="left")
+    truth = search.best.result.true_anchors is not None
+    for col in ["rope law", "c N s/m", "fit cost", "sigma", "resid mm"] + (["max error mm"] if truth else []) + [""]:
+        t.add_column(col, justify="right")
+    for f in search.fits:
+        res = f.result
+        mark = "best" if f is search.best else ("refined" if f.refined else "")
+        t.add_row(f.law, f"{f.damping:.0f}", f"{res.fit_cost:.3f}", f"{res.residual_sigma:.2f}",
+                  f"{res.kinematic_rms * 1e3:.3f}", *([f"{res.anchor_error.max() * 1e3:.2f}"] if truth else []), mark)
+    out.print(t)
+    out.print(f"best: {search.best.law} law, c = {search.best.damping:.0f} N s/m (fit cost: mean robust loss per "
+              "whitened residual; about 1 where model and noise model fit)")
+    for w in search.warnings:
+        out.print(f"[yellow]warning[/]: {escape(w)}")
 
 
 def reconstruct(

@@ -14,8 +14,10 @@ from cdpr_ti.apps.identify import (
     acceleration_kernel,
     angular_motion,
     elongation,
+    _parabola_vertex,
     error_stats,
     identify_robot,
+    identify_rope_model,
     mechanism_toml,
 )
 from cdpr_ti.apps.measurement import add_noise
@@ -286,6 +288,56 @@ def test_recovers_simulated_robots_from_the_simulators_drives():
     assert stats["median_mm"] < 1.0 and stats["worst_mm"] < 5.0, stats
 
 
+def test_parabola_vertex_is_the_minimum_of_the_parabola_through_three_samples():
+    x = np.log([100.0, 300.0, 1000.0])
+    assert np.exp(_parabola_vertex(x, 2.0 * (x - np.log(420.0)) ** 2 + 0.6)) == pytest.approx(420.0, rel=1e-9)
+    rng = np.random.default_rng(0)
+    for _ in range(50):  # against numpy's least-squares quadratic (exact through three points)
+        xs = np.sort(rng.uniform(0.0, 8.0, 3))
+        ys = np.r_[rng.uniform(0.1, 2.0), 0.0, rng.uniform(0.1, 2.0)]
+        a, b, _ = np.polyfit(xs, ys, 2)
+        assert _parabola_vertex(xs, ys) == pytest.approx(-b / (2 * a), abs=1e-9)
+        assert xs[0] <= _parabola_vertex(xs, ys) <= xs[2]
+    assert _parabola_vertex(x, np.array([1.0, 1.0, 1.0])) == x[1]  # flat: the middle sample
+
+
+def test_rope_model_candidates_must_ascend_and_name_each_law_once():
+    from cdpr_ti.config import ConfigError
+
+    for bad in ({"identification.rope_model.damping": [300.0, 100.0]},
+                {"identification.rope_model.laws": ["geometric", "geometric"]},
+                {"identification.rope_model.damping": [-1.0]}):
+        with pytest.raises(ConfigError) as e:
+            load_config(overrides=bad)
+        assert any("rope_model" in path for path, _ in e.value.problems), e.value.problems
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("law, damping", [("elongation", 300.0), ("geometric", 1000.0)])
+def test_rope_model_search_finds_the_simulators_rope_law_and_damping(law, damping):
+    """Planner drives of a simulated robot (Taichi dynamics, the compensator, sensor noise added) whose ropes damp
+    under ``law`` at ``damping``: of both laws at dampings over more than a decade around the truth, the lowest fit
+    cost is the true law with a damping within a factor 1.5, and its anchors beat those of the other law's best fit
+    (a wrong rope model integrates the wrong elongations)."""
+    from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors
+    from cdpr_ti.apps.planner import PlannedController, plan_to_goals
+    from cdpr_ti.apps.train import PAPER_TARGETS
+
+    cfg = load_config(preset="paper", overrides={"simulation.damping_rate": law, "mechanism.rope_damping": damping,
+                                                 "identification.rope_model.damping": [100.0, 300.0, 1000.0, 3000.0]})
+    dcfg = drive_config(cfg, True)
+    anchors = evaluation_anchors(cfg, 1, 5)
+    drives = []
+    for j, target in enumerate(PAPER_TARGETS[:2]):
+        plan = plan_to_goals(dcfg, anchors, np.asarray(target, dtype=float)[None])
+        drives.append(add_noise(drive(dcfg, PlannedController(dcfg, plan.commands), anchors), cfg.identification.noise, seed=j))
+    search = identify_rope_model(cfg, drives, anchors[0])
+    assert search.best.law == law and damping / 1.5 < search.best.damping < damping * 1.5, search.best
+    other = min((f for f in search.fits if f.law != law), key=lambda f: f.result.fit_cost)
+    assert search.best.result.anchor_error.max() < 0.5 * other.result.anchor_error.max()
+    assert search.cfg.simulation.damping_rate == law and search.cfg.mechanism.rope_damping == search.best.damping
+
+
 def test_cli_identify_writes_a_loadable_robot_and_rejects_a_bad_robot_index(tmp_path):
     from cdpr_ti.apps.evaluate import DriveSet, Evaluation, save_trajectories
     from cli.main import app
@@ -305,3 +357,26 @@ def test_cli_identify_writes_a_loadable_robot_and_rejects_a_bad_robot_index(tmp_
     assert np.abs(np.asarray(loaded.mechanism.anchors) - anchors).max() < 1e-3  # float32 storage of the drives
     bad = runner.invoke(app, ["identify", str(path), "--robot", "3"])
     assert bad.exit_code == 2 and "--robot" in bad.stdout + bad.stderr
+
+
+def test_cli_identify_rope_model_tables_the_candidates_and_writes_the_law(tmp_path):
+    """Quasi-static drives of ropes without damping: the least damping tried fits best, at the edge of the
+    candidates (a warning says so), and the robot file carries the law and damping and loads back."""
+    from cdpr_ti.apps.evaluate import DriveSet, Evaluation, save_trajectories
+    from cli.main import app
+
+    anchors = robot(4)
+    sets = [DriveSet(group="test", label=f"d{j}", kind="true", target=np.zeros(3), compensator=False, frame_yaw_deg=0.0,
+                     speed=None, drives=d) for j, d in enumerate(forward_drives(anchors))]
+    path = tmp_path / "drives.npz"
+    save_trajectories(Evaluation(CFG, sets, {}, 0.0), path)
+    result = CliRunner().invoke(app, ["identify", str(path), "--rope-model", "-o", str(tmp_path / "robot.toml"),
+                                      "--set", "identification.noise.pose_mm=0.01",
+                                      "--set", "identification.rope_model.damping=[10.0,100.0,1000.0]"],
+                                env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.stdout
+    assert "Rope models fitted to robot 0" in result.stdout and "smallest damping tried" in result.stdout
+    loaded = load_config(path=tmp_path / "robot.toml")
+    assert loaded.mechanism.rope_damping == 10.0
+    assert loaded.simulation.damping_rate in ("geometric", "elongation")
+    assert np.abs(np.asarray(loaded.mechanism.anchors) - anchors).max() < 1e-3

@@ -13,6 +13,9 @@ Two relations enter, each whitened by the measurement noise of :class:`cdpr_ti.c
 
 Only the valid points of each drive (before its first violation) enter. Standard deviations: the Newey-West
 sandwich over the residuals of each drive (identification.covariance), or ``s^2 (J^T J)^-1``.
+
+The rope law and its damping c are chosen, where they are not known, by fitting under each candidate and keeping
+the lowest fit cost (:func:`identify_rope_model`): a wrong one integrates the wrong elongations.
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ class Identified:
     kinematic_rms: float  # m, raw residual
     force_rms: float  # N, raw residual (nan without the force balance)
     residual_sigma: float  # rms of the whitened residuals (1 when the noise model is right)
+    fit_cost: float  # mean robust loss per residual that enters the fit (whitened: about 1 where the model fits)
     singular_values: np.ndarray
     rope_rms: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (n,) kinematic residual rms per rope, m
     warnings: list[str] = field(default_factory=list)
@@ -310,6 +314,7 @@ class _Problem:
         slack_ropes, slack_points = self._near_slack(self.unpack(x)[2])
         cov += np.einsum("tn,nm->tnm", np.where(slack_ropes, SLACK_LENGTH_STD**2, 0.0), np.eye(self.n))
         self.chol_kin = np.linalg.cholesky(cov)
+        self.fit_rows = ~slack_ropes.ravel()  # data rows that enter the fit (the rest: near slack, left out)
         if self.use_force:
             W = self._structure(u)
             # One sample's tension noise, not the average's: neighbouring windows overlap, and what a fit over
@@ -329,6 +334,7 @@ class _Problem:
             left_out = slack_points | ~self.balance_row
             cov_f += np.einsum("t,ij->tij", np.where(left_out, SLACK_WRENCH_STD**2, 0.0), np.eye(6))
             self.chol_force = np.linalg.cholesky(cov_f)
+            self.fit_rows = np.r_[self.fit_rows, np.repeat(~left_out, 6)]
 
     def _rope_geometry(self, anchors, poses):
         """At ``poses`` (M, 6): rope directions u (M, n, 3), lengths (M, n) and arms from the centre of mass to the
@@ -384,6 +390,14 @@ class _Problem:
         weight = {"linear": np.ones_like(z), "soft_l1": 1.0 / np.sqrt(1.0 + z),
                   "huber": np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0))), "cauchy": 1.0 / (1.0 + z)}[loss]
         self.robust = np.sqrt(weight)
+
+    def cost(self, x: np.ndarray, loss: str, scale: float) -> float:
+        """Mean robust loss (scipy's rho of ``loss``, times scale^2) of the whitened residuals of ``x`` over the data
+        rows that enter the fit: comparable between fits of the same drives under different rope models."""
+        z = (self.whitened(x)[self.fit_rows] / scale) ** 2
+        rho = {"linear": z, "soft_l1": 2.0 * (np.sqrt(1.0 + z) - 1.0),
+               "huber": np.where(z <= 1.0, z, 2.0 * np.sqrt(np.maximum(z, 1.0)) - 1.0), "cauchy": np.log1p(z)}[loss]
+        return float(scale**2 * rho.mean())
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         """Robustly weighted whitened data residuals, then the prior on the anchors."""
@@ -447,6 +461,94 @@ def identify_robot(cfg: Config, drives: list[Drives], true_anchors: np.ndarray |
     return _report(cfg, prob, x, result.success, true_anchors)
 
 
+# -- rope model -----------------------------------------------------------------------------------
+
+LAWS_APART = 0.05  # relative difference of the laws' lowest fit costs below which the drives do not tell them apart
+
+
+@dataclass
+class RopeModelFit:
+    """One rope model tried on a robot's drives: the law (simulation.damping_rate), the damping c, N s/m, the fit;
+    refined: c interpolated between the candidates of identification.rope_model.damping."""
+
+    law: str
+    damping: float
+    result: Identified
+    refined: bool = False
+
+
+@dataclass
+class RopeModelSearch:
+    """Every rope model tried on one robot (candidates in order, then the refined damping), the best of them
+    (lowest fit cost), ``cfg`` with its law and damping, and warnings in words."""
+
+    fits: list[RopeModelFit]
+    best: RopeModelFit
+    cfg: Config
+    warnings: list[str]
+
+
+def with_rope_model(cfg: Config, law: str, damping: float) -> Config:
+    """``cfg`` with simulation.damping_rate ``law`` and mechanism.rope_damping ``damping`` (N s/m)."""
+    from cdpr_ti.config import make_config
+
+    return make_config(cfg, overrides={"simulation.damping_rate": law, "mechanism.rope_damping": float(damping)})
+
+
+def identify_rope_model(cfg: Config, drives: list[Drives], true_anchors: np.ndarray | None = None,
+                        on_fit=None) -> RopeModelSearch:
+    """Identify one robot under every law and damping of identification.rope_model and keep the lowest fit cost
+    (the estimator's own objective per residual, so a wrong rope law or damping, which integrates the wrong
+    elongations, shows as misfit); the best law's damping is then refined at the vertex of a parabola in log c
+    through its lowest candidate and their two neighbours. ``on_fit(done, total)`` after each fit."""
+    search = cfg.identification.rope_model
+    grid = search.damping
+    total = len(search.laws) * len(grid) + 1
+    fits: list[RopeModelFit] = []
+
+    def fit(law, c, refined=False):
+        fits.append(RopeModelFit(law, float(c), identify_robot(with_rope_model(cfg, law, c), drives, true_anchors),
+                                 refined))
+        if on_fit:
+            on_fit(len(fits), total)
+        return fits[-1]
+
+    for law in search.laws:
+        for c in grid:
+            fit(law, c)
+    best = min(fits, key=lambda f: f.result.fit_cost)
+    row = [f for f in fits if f.law == best.law]
+    i = row.index(best)
+    warnings = []
+    if 0 < i < len(row) - 1:
+        x = np.log(grid[i - 1: i + 2])
+        y = np.array([f.result.fit_cost for f in row[i - 1: i + 2]])
+        refined = fit(best.law, np.exp(_parabola_vertex(x, y)), refined=True)
+        best = min(best, refined, key=lambda f: f.result.fit_cost)
+    else:
+        if on_fit:
+            on_fit(total, total)
+        if len(grid) > 1:
+            warnings.append(f"the lowest fit cost lies at the {'smallest' if i == 0 else 'largest'} damping tried "
+                            f"({best.damping:g} N s/m): widen identification.rope_model.damping")
+    lowest = {law: min(f.result.fit_cost for f in fits if f.law == law) for law in search.laws}
+    if len(lowest) == 2 and abs(lowest["geometric"] - lowest["elongation"]) < LAWS_APART * min(lowest.values()):
+        warnings.append(f"the drives hardly tell the rope laws apart (lowest fit costs: geometric "
+                        f"{lowest['geometric']:.3f}, elongation {lowest['elongation']:.3f}): drives whose rope speeds "
+                        "change faster separate them")
+    return RopeModelSearch(fits, best, with_rope_model(cfg, best.law, best.damping), warnings)
+
+
+def _parabola_vertex(x: np.ndarray, y: np.ndarray) -> float:
+    """Abscissa of the vertex of the parabola through three points (x ascending, y[1] the lowest), within x[0]..x[2]."""
+    (x0, x1, x2), (y0, y1, y2) = x, y
+    den = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0)
+    if den == 0.0:
+        return float(x1)
+    num = (x1 - x0) ** 2 * (y1 - y2) - (x1 - x2) ** 2 * (y1 - y0)
+    return float(np.clip(x1 - 0.5 * num / den, x0, x2))
+
+
 def _report(cfg: Config, prob: _Problem, x: np.ndarray, success: bool, true_anchors) -> Identified:
     ident, n = cfg.identification, prob.n
     J = prob.jacobian(x)
@@ -487,7 +589,7 @@ def _report(cfg: Config, prob: _Problem, x: np.ndarray, success: bool, true_anch
         anchors=anchors, rest=rest, stiffness=float(k), anchor_std=a_std, rest_std=std[3 * n: 4 * n],
         stiffness_std=float(std[4 * n] * prob.k0) if prob.fit_k else 0.0, points=len(prob.poses),
         kinematic_rms=float(np.sqrt((kin**2).mean())), force_rms=float(np.sqrt((force**2).mean())) if force is not None else float("nan"),
-        residual_sigma=float(np.sqrt(s2)), singular_values=sv, rope_rms=np.sqrt((kin**2).mean(axis=0)), warnings=warnings,
+        residual_sigma=float(np.sqrt(s2)), fit_cost=prob.cost(x, ident.loss, ident.loss_scale), singular_values=sv, rope_rms=np.sqrt((kin**2).mean(axis=0)), warnings=warnings,
         true_anchors=None if true_anchors is None else np.asarray(true_anchors, dtype=float), success=bool(success),
     )
 
@@ -542,9 +644,10 @@ def identify_all(cfg: Config, sets: list[tuple[dict, Drives]], robots: list[int]
 # -- output ---------------------------------------------------------------------------------------
 
 
-def mechanism_toml(cfg: Config, result: Identified, source: str = "") -> str:
+def mechanism_toml(cfg: Config, result: Identified, source: str = "", rope_law: bool = False) -> str:
     """The [mechanism] section of ``cfg`` with the identified anchors (and stiffness), as TOML that
-    ``load_config(path=...)`` reads; stds, offsets and residuals as comments."""
+    ``load_config(path=...)`` reads; stds, offsets and residuals as comments. ``rope_law``: the rope law and damping
+    were identified too (:func:`identify_rope_model`), so a [simulation] section gives the law."""
     from cdpr_ti.config import to_toml
 
     mech = cfg.mechanism.model_copy(update={"anchors": result.anchors.tolist(),
@@ -562,7 +665,11 @@ def mechanism_toml(cfg: Config, result: Identified, source: str = "") -> str:
     if cfg.identification.stiffness:
         lines.append(f"# Rope stiffness std: {result.stiffness_std:.4g} N/m")
     lines += [f"# warning: {w}" for w in result.warnings]
-    return "\n".join(lines) + "\n" + section.rstrip() + "\n"
+    text = "\n".join(lines) + "\n" + section.rstrip() + "\n"
+    if rope_law:
+        text += (f"\n# Rope law and damping (mechanism.rope_damping) identified: the lowest fit cost of "
+                 f"identification.rope_model.\n[simulation]\ndamping_rate = \"{cfg.simulation.damping_rate}\"\n")
+    return text
 
 
 def error_stats(results: list[Identified]) -> dict[str, float]:

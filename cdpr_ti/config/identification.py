@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from cdpr_ti.config.schema import NonNegative, Positive, Section, Vec3
 
@@ -48,6 +48,24 @@ class Planner(Section):
         0.0, description="Extra margin inside [F_min, F_max] on top of mechanism.pretension_margin for the planned "
         "tensions, N: room for the error of the believed geometry (a 1 mm rope-length error is k x 1 mm = 10 N)."
     )
+
+
+class RopeModel(Section):
+    """The rope laws and dampings `cdpr-ti identify --rope-model` fits: every law with every damping, the lowest
+    fit cost wins, and its damping is refined between its neighbours (a parabola in log c)."""
+
+    laws: Annotated[list[Literal["geometric", "elongation"]], Field(min_length=1, max_length=2)] = Field(
+        ["geometric", "elongation"], description="Readings of the rope damping tried (simulation.damping_rate).")
+    damping: Annotated[list[Positive], Field(min_length=1, max_length=20)] = Field(
+        [100.0, 200.0, 500.0, 1000.0, 2000.0], description="Rope dampings c tried, N s/m (ascending).")
+
+    @model_validator(mode="after")
+    def _distinct(self) -> RopeModel:
+        if any(b <= a for a, b in zip(self.damping, self.damping[1:])):
+            raise ValueError(f"rope_model.damping {self.damping} must be strictly ascending")
+        if len(set(self.laws)) < len(self.laws):
+            raise ValueError(f"rope_model.laws {self.laws} names a law twice")
+        return self
 
 
 class Identification(Section):
@@ -94,3 +112,4 @@ class Identification(Section):
         "the true anchors and with the anchors identified from the agents' (noisy) drives."
     )
     planner: Planner = Field(default_factory=Planner)
+    rope_model: RopeModel = Field(default_factory=RopeModel)
