@@ -15,6 +15,7 @@ from cdpr_ti.apps.identify import (
     angular_motion,
     elongation,
     _parabola_vertex,
+    _robust_loss,
     error_stats,
     identify_robot,
     identify_rope_model,
@@ -299,6 +300,21 @@ def test_parabola_vertex_is_the_minimum_of_the_parabola_through_three_samples():
         assert _parabola_vertex(xs, ys) == pytest.approx(-b / (2 * a), abs=1e-9)
         assert xs[0] <= _parabola_vertex(xs, ys) <= xs[2]
     assert _parabola_vertex(x, np.array([1.0, 1.0, 1.0])) == x[1]  # flat: the middle sample
+
+
+@pytest.mark.parametrize("loss", ["linear", "soft_l1", "huber", "cauchy"])
+def test_robust_loss_is_scipys_and_its_weight_the_derivative(loss):
+    """rho against the cost scipy's least_squares reports for fixed residuals (0.5 scale^2 sum rho((r/scale)^2)),
+    the IRLS weight against a central difference of rho."""
+    from scipy.optimize import least_squares
+
+    r, scale = np.linspace(-7.0, 7.0, 41), 3.0
+    rho, weight = _robust_loss((r / scale) ** 2, loss)
+    fixed = least_squares(lambda x: r + 0.0 * x[0], [0.0], loss=loss, f_scale=scale, max_nfev=1)
+    assert 0.5 * scale**2 * rho.sum() == pytest.approx(fixed.cost, rel=1e-12)
+    z, h = np.array([0.3, 0.8, 2.5, 20.0]), 1e-6
+    numeric = (_robust_loss(z + h, loss)[0] - _robust_loss(z - h, loss)[0]) / (2 * h)
+    assert np.allclose(_robust_loss(z, loss)[1], numeric, rtol=1e-6)
 
 
 def test_rope_model_candidates_must_ascend_and_name_each_law_once():

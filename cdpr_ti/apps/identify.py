@@ -386,18 +386,12 @@ class _Problem:
 
     def set_robust(self, x: np.ndarray, loss: str, scale: float) -> None:
         """Down-weight outlying data rows by the IRLS weight of ``loss`` at the whitened residuals of ``x``."""
-        z = (self.whitened(x) / scale) ** 2
-        weight = {"linear": np.ones_like(z), "soft_l1": 1.0 / np.sqrt(1.0 + z),
-                  "huber": np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0))), "cauchy": 1.0 / (1.0 + z)}[loss]
-        self.robust = np.sqrt(weight)
+        self.robust = np.sqrt(_robust_loss((self.whitened(x) / scale) ** 2, loss)[1])
 
     def cost(self, x: np.ndarray, loss: str, scale: float) -> float:
         """Mean robust loss (scipy's rho of ``loss``, times scale^2) of the whitened residuals of ``x`` over the data
         rows that enter the fit: comparable between fits of the same drives under different rope models."""
-        z = (self.whitened(x)[self.fit_rows] / scale) ** 2
-        rho = {"linear": z, "soft_l1": 2.0 * (np.sqrt(1.0 + z) - 1.0),
-               "huber": np.where(z <= 1.0, z, 2.0 * np.sqrt(np.maximum(z, 1.0)) - 1.0), "cauchy": np.log1p(z)}[loss]
-        return float(scale**2 * rho.mean())
+        return float(scale**2 * _robust_loss((self.whitened(x)[self.fit_rows] / scale) ** 2, loss)[0].mean())
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         """Robustly weighted whitened data residuals, then the prior on the anchors."""
@@ -434,6 +428,17 @@ class _Problem:
             jf = self._averaged(jf)
             blocks.append(np.linalg.solve(self.chol_force, jf).reshape(N * 6, self.size))
         return np.concatenate(blocks)
+
+
+def _robust_loss(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
+    """scipy.optimize.least_squares' robust ``loss`` at ``z`` = (residual / scale)^2: rho(z) and its derivative,
+    the IRLS weight."""
+    root = np.sqrt(1.0 + z)
+    big = np.sqrt(np.maximum(z, 1.0))
+    return {"linear": (z, np.ones_like(z)),
+            "soft_l1": (2.0 * (root - 1.0), 1.0 / root),
+            "huber": (np.where(z <= 1.0, z, 2.0 * big - 1.0), np.where(z <= 1.0, 1.0, 1.0 / big)),
+            "cauchy": (np.log1p(z), 1.0 / (1.0 + z))}[loss]
 
 
 # -- fit ------------------------------------------------------------------------------------------
