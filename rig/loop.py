@@ -27,7 +27,7 @@ import numpy as np
 
 from cdpr_ti.apps.drive_quality import Drives
 from cdpr_ti.config import Config
-from cdpr_ti.envs.observation import ObservationBuilder
+from cdpr_ti.envs.observation import ObservationBuilder, configured_rope_model
 from cdpr_ti.envs.task import applied_action, compensator_active, compensator_command
 from rig.errors import RigError
 from rig.pose import PoseSource
@@ -327,6 +327,7 @@ class RigDriver:
         actions = np.full((T, n), np.nan)
         timings, lateness = [], []
         builder = ObservationBuilder(cfg, 1)
+        rope_model = configured_rope_model(cfg)
         bound = cfg.environment.action_bound
         compensate = compensator_active(cfg) if compensate is None else compensate
         d = self.sent.copy()
@@ -376,7 +377,7 @@ class RigDriver:
                 if k == T:
                     self.recorder.period(record)
                     break
-                frame = builder.frame(pose[None], tension[None], d[None], last_action[None])
+                frame = builder.frame(pose[None], tension[None], d[None], last_action[None], rope_model)
                 builder.reset(frame) if k == 0 else builder.push(frame)
                 obs = builder.observation()
                 t_obs = time.monotonic()

@@ -68,12 +68,14 @@ def test_onnx_metadata_describes_the_driver(agent, session):
 @pytest.mark.parametrize("extras", [False, True])
 def test_observation_layout_counts_what_the_environment_builds(preset, extras):
     overrides = {"environment.observation.history": 2, "environment.observation.include_rope_commands": True,
-                 "environment.observation.include_actions": False} if extras else {}
+                 "environment.observation.include_actions": False,
+                 "environment.observation.rope_model": ["law"]} if extras else {}
     cfg = load_config(preset=preset, overrides=overrides)
     size, text = observation_layout(cfg)
     assert size == DriveTask(cfg, 1).obs_dim
     assert ("on x,z,beta (3)" in text) == (preset == "planar4")
     assert ("cumulative rope commands" in text) == extras and ("previous action" in text) != extras
+    assert ("rope model" in text) == extras
 
 
 def test_missing_exporter_packages_are_named(agent, tmp_path, monkeypatch):

@@ -7,6 +7,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cdpr_ti import load_config
+from cdpr_ti.config import make_config
 from cdpr_ti.apps.baselines import ModelBasedController
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, tiled
@@ -99,6 +100,40 @@ def test_auto_substeps_follow_the_given_robots_physics(paper):
 def _free_config(paper):
     """No compensator, training termination: the sensors cannot change the dynamics."""
     return load_config(preset="paper", overrides={"compensator.mode": "off", "environment.termination": "train"})
+
+
+def test_observed_rope_model_is_each_robots_own_and_follows_its_redraws():
+    observed = {"environment.observation.rope_model": ["stiffness", "law", "damping"],  # always in the layout's order
+                "environment.observation.history": 1}
+    cfg = load_config(preset="paper", overrides={**RANDOM_PHYSICS, **observed})
+    physics = RobotPhysics(np.array([5e3, 1e4, 2e4]), np.array([100.0, 300.0, 1000.0]), np.ones(3),
+                           np.array([True, False, True]))
+    task = DriveTask(cfg, 3, anchors=evaluation_anchors(cfg, 3, 1), physics=physics)
+    task.reset()
+    frame = task.observations.frame_dim
+    expected = [[1.0, -0.47712, -0.30103], [-1.0, 0.0, 0.0], [1.0, 0.52288, 0.30103]]  # law, log10(c/300), log10(k/1e4)
+    observations = [task.observation()]
+    task.step(np.zeros((3, 8)))
+    observations.append(task.observation())
+    for obs in observations:
+        for slot in range(2):  # every frame of the history carries it
+            np.testing.assert_allclose(obs[:, (slot + 1) * frame - 3:(slot + 1) * frame], expected, atol=1e-5)
+    drawn = DriveTask(cfg, 64)
+    for _ in range(2):  # new physics on every redraw, and the observation with it
+        drawn.reset()
+        features = drawn.observation()[:, frame - 3:frame]
+        p = drawn.sim.physics
+        np.testing.assert_array_equal(features[:, 0] > 0, p.total_rate)
+        np.testing.assert_allclose(10 ** features[:, 1] * 300.0, p.damping, rtol=1e-5)
+        np.testing.assert_allclose(10 ** features[:, 2] * 1e4, p.stiffness, rtol=1e-5)
+    assert 0 < p.total_rate.sum() < 64
+    some = DriveTask(make_config(cfg, overrides={"environment.observation.rope_model": ["stiffness", "law"]}), 3,
+                     anchors=evaluation_anchors(cfg, 3, 1), physics=physics)
+    some.reset()
+    assert some.observations.frame_dim == frame - 1
+    np.testing.assert_allclose(some.observation()[:, frame - 3:frame - 1], np.asarray(expected)[:, [0, 2]], atol=1e-5)
+    with pytest.raises(ValueError, match=r"environment.observation.rope_model names a quantity twice"):
+        make_config(cfg, overrides={"environment.observation.rope_model": ["law", "law"]})
 
 
 def test_delayed_measurements_are_the_true_state_of_earlier_steps(paper):

@@ -75,9 +75,12 @@ def drive_twin(cfg, policy, folder, dry_run=False, **kwargs):
     return outcome, twin
 
 
-@pytest.mark.parametrize("winch_acceleration", [None, 0.2])
-def test_rig_drive_against_the_noise_free_twin_follows_the_simulated_drive_of_the_same_robot(tmp_path, winch_acceleration):
-    cfg = rig_config(tmp_path, **{"environment.winch_acceleration": winch_acceleration})
+@pytest.mark.parametrize("overrides", [
+    {}, {"environment.winch_acceleration": 0.2},
+    # the rig observes the configured rope model as the simulator its robot's own
+    {"environment.observation.rope_model": ["law", "damping", "stiffness"], "mechanism.rope_damping": 500.0}])
+def test_rig_drive_against_the_noise_free_twin_follows_the_simulated_drive_of_the_same_robot(tmp_path, overrides):
+    cfg = rig_config(tmp_path, **overrides)
     policy = Scaled(fixed_policy(ObservationBuilder(cfg, 1).obs_dim, N), 0.3)
     outcome, twin = drive_twin(cfg, policy, tmp_path / "run")
     reference = drive(cfg, policy_controller(policy.act), twin.anchors[None])

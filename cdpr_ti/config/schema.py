@@ -238,6 +238,19 @@ class Observation(Section):
     include_rope_commands: bool = Field(
         False, description="Append the cumulative rope command d (scaled by pose_bounds[0]) to each frame."
     )
+    rope_model: list[Literal["law", "damping", "stiffness"]] = Field(
+        [], description="The robot's rope model appended to each frame, any of 'law' (+1 damping on the elongation "
+        "rate, -1 on dL/dt), 'damping' (log10(c / 300 N s/m)) and 'stiffness' (log10(k / 1e4 N/m)), in that order. "
+        "In simulation each robot's own; on a rig mechanism.rope_damping, rope_stiffness and simulation.damping_rate, "
+        "as `cdpr-ti identify --rope-model` writes them. Randomize what is observed in training "
+        "(randomization.physics): a value never seen there misleads the agent."
+    )
+
+    @model_validator(mode="after")
+    def _rope_model_once_each(self):
+        if len(set(self.rope_model)) != len(self.rope_model):
+            raise ValueError(f"environment.observation.rope_model names a quantity twice: {self.rope_model}")
+        return self
 
 
 class Environment(Section):

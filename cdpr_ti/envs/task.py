@@ -153,7 +153,7 @@ class DriveTask:
         """(N, frame_dim) observation frame of measured pose (N, 6) and tensions (N, n) (None: the true ones), see
         :mod:`cdpr_ti.envs.observation`."""
         tension = self.sim.tension if tension is None else tension
-        return self.observations.frame(pose, tension, self.sim.rope_command, self.last_action)
+        return self.observations.frame(pose, tension, self.sim.rope_command, self.last_action, self.sim.physics)
 
     def _measure(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Take the sensors' measurements for the robots in ``mask`` (all if None); returns the (N, frame_dim) frame."""
