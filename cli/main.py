@@ -137,7 +137,7 @@ def train(
     import time as _time
 
     from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
-    from cdpr_ti.apps.train import PAPER_TARGETS, run_to_keep, training_device
+    from cdpr_ti.apps.train import PAPER_TARGETS, run_to_keep, training_device, unvaried_rope_model
     from cdpr_ti.run_dir import has_checkpoint
 
     if resume is not None:
@@ -179,6 +179,11 @@ def train(
             training_device(job_cfg)
         except ConfigError as e:
             fail(e.problems)
+    if unvaried := unvaried_rope_model(jobs[0][0]):
+        err.print(f"[yellow]warning[/]: environment.observation.rope_model observes {', '.join(unvaried)}, which this "
+                  "training never varies (randomization.physics: total_rate_share strictly between 0 and 1 for the "
+                  "law, a damping or stiffness range): the agent sees one value, and on a robot with another it may "
+                  "fail (docs/robustness.md)")
     if jobs_at_once > 1 and len(jobs) > 1:
         trained, failures = _train_side_by_side(jobs, jobs_at_once)
     else:

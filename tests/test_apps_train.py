@@ -14,7 +14,9 @@ from cdpr_ti import load_config
 from cdpr_ti import run_dir as rd
 from cdpr_ti.agent import Agent
 import cdpr_ti.apps.train as train_module
-from cdpr_ti.apps.train import TrainingDiverged, evaluate_policy, row_qualities, score, selection_rank, train
+from cdpr_ti.apps.train import (TrainingDiverged, evaluate_policy, row_qualities, score, selection_rank, train,
+                                unvaried_rope_model)
+from cdpr_ti.envs.observation import ObservationBuilder
 from cli.main import app
 
 TINY = [
@@ -158,6 +160,22 @@ def test_train_command_writes_a_run_and_reports(tmp_path):
     assert cfg.environment.target == [0.4, -0.4, 0.75]
     agent = Agent.load(tmp_path / "r")
     assert agent.act(np.zeros(agent.policy.norm.mean.shape[0])).shape == (8,)
+
+
+def test_training_that_observes_a_rope_model_it_never_varies_is_warned_and_the_agent_sees_it(tmp_path):
+    args = ["train", "-o", str(tmp_path / "r"), "--set", 'environment.observation.rope_model=["law", "stiffness"]',
+            "--set", "randomization.physics.stiffness=[5000, 20000]"]
+    for item in LIFE:
+        args += ["--set", item]
+    result = invoke(*args)
+    assert result.exit_code == 0, result.output
+    assert "rope_model observes law, which this training never varies" in " ".join(result.output.split())
+    agent = Agent.load(tmp_path / "r")
+    plain = load_config(overrides=LIFE)
+    assert agent.policy.norm.mean.shape[0] == 2 * (ObservationBuilder(plain, 1).frame_dim + 2)  # history 1
+    varied = load_config(overrides=["environment.observation.rope_model=[\"law\"]",
+                                    "randomization.physics.total_rate_share=0.5"])
+    assert unvaried_rope_model(varied) == [] and unvaried_rope_model(agent.config) == ["law"]
 
 
 @pytest.mark.parametrize("jobs", ["1", "2"])

@@ -110,6 +110,15 @@ def training_device(cfg: Config) -> torch.device:
     return torch.device(device)
 
 
+def unvaried_rope_model(cfg: Config) -> list[str]:
+    """The quantities of ``environment.observation.rope_model`` that training never varies (randomization.physics
+    leaves them at the mechanism's): the agent sees one value of each, and on a robot with another it may fail."""
+    physics = cfg.randomization.physics
+    varied = {"law": physics.total_rate_share not in (None, 0.0, 1.0), "damping": physics.damping is not None,
+              "stiffness": physics.stiffness is not None}
+    return [q for q in cfg.environment.observation.rope_model if not varied[q]]
+
+
 def resumed_config(stored: Config, asked: Config | None) -> Config:
     """The configuration of a resumed run: the stored one, with ``training.total_steps`` taken from ``asked``
     (extending a run is the one change a resume accepts); any other difference is a ConfigError naming it."""
