@@ -71,10 +71,14 @@ def register(app: typer.Typer) -> None:
         no_baselines: Annotated[bool, typer.Option("--no-baselines", help="Skip the model-based baselines.")] = False,
         json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the rows and per-driver summary as JSON here.")] = None,
         png: Annotated[Optional[Path], typer.Option(help="Write a heat map PNG here.")] = None,
+        told_rope_model: Annotated[str, typer.Option(
+            "--told-rope-model", help="What agents that observe the rope model (environment.observation.rope_model) "
+            "are told: 'cell', each cell's own (a rig whose rope model was identified), or 'configured', the "
+            "configuration's in every cell (a rig nobody identified).")] = "cell",
     ):
         """Drive unknown robots under every combination of rope law, damping, stiffness, sensor noise and delay."""
         from cdpr_ti.apps.evaluate import agent_config
-        from cdpr_ti.apps.robustness import GridAxes, robustness_grid, save_json
+        from cdpr_ti.apps.robustness import TOLD_ROPE_MODELS, GridAxes, robustness_grid, save_json
 
         default = GridAxes()
         axes = GridAxes(
@@ -85,6 +89,8 @@ def register(app: typer.Typer) -> None:
             delays=_values("--delays", delays, int, default.delays),
         )
         problems = axes.problems()
+        if told_rope_model not in TOLD_ROPE_MODELS:
+            problems.append(("told-rope-model", f"{told_rope_model!r} is not one of {', '.join(TOLD_ROPE_MODELS)}"))
         if problems:
             fail([(f"--{axis}", msg) for axis, msg in problems], title="invalid option")
         options = {k: v for k, v in (("robots", robots), ("seed", seed), ("policy", which)) if v is not None}
@@ -109,7 +115,7 @@ def register(app: typer.Typer) -> None:
         with Progress(TextColumn("[bold]robustness"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                       TimeElapsedColumn(), console=err, transient=True) as bar:
             task = bar.add_task("grid", total=None, info="")
-            grid = robustness_grid(cfg, agents, axes, baselines=not no_baselines,
+            grid = robustness_grid(cfg, agents, axes, baselines=not no_baselines, told_rope_model=told_rope_model,
                                    on_progress=lambda label, j, n, t, T: bar.update(
                                        task, completed=j * T + t, total=n * T, info=f"driver {j + 1}/{n}: {escape(label)}"))
         _print_grid(grid)

@@ -4,13 +4,15 @@ import json
 
 import numpy as np
 import pytest
+from conftest import fixed_policy
 from typer.testing import CliRunner
 
 from cdpr_ti import load_config
 from cdpr_ti.config import make_config
 from cdpr_ti.apps.baselines import ModelBasedController
-from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
+from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, tiled
+from cdpr_ti.envs.observation import ObservationBuilder
 from cdpr_ti.envs.robots import RobotSampler, draw_anchors, make_sim, resolved_substeps
 from cdpr_ti.envs.sensors import SensorSettings
 from cdpr_ti.envs.task import DriveTask, compensator_command
@@ -217,6 +219,40 @@ def test_grid_cells_batched_in_one_simulation_match_separate_drives():
         q = quality(drive(acfg, true_plan(dcfg), anchors), acfg.environment.target)
         for key in ("valid_fraction", "short_drives", "directionality", "progress"):
             assert row[key] == pytest.approx(q[key], abs=1e-9), key
+
+
+def test_an_agent_told_the_configured_rope_model_sees_it_in_every_cell_and_drives_the_cells_own():
+    """An agent observing the law, told the configuration's (dL/dt) in a cell under the elongation law, drives as
+    the same agent in drive() of that cell with the law entry of its observation overwritten by hand."""
+    base = load_config(preset="paper", overrides={"environment.episode_duration": 1.0,
+                                                  "environment.observation.rope_model": ["law"]})
+    dcfg = drive_config(base)
+    anchors = evaluation_anchors(dcfg, 3, 9)
+    agent = fixed_policy(DriveTask(dcfg, 1).obs_dim, 8)
+    cells = [dict(reading="geometric", damping=1000.0, stiffness=1e4, sensors="none", delay=0),
+             dict(reading="elongation", damping=300.0, stiffness=1e4, sensors="none", delay=0)]
+    told_cell = drive_cells(dcfg, policy_controller(agent.act), anchors, cells)
+    told_configured = drive_cells(dcfg, policy_controller(agent.act), anchors, cells, told_rope_model="configured")
+    assert told_configured[0] == told_cell[0]  # the configuration's rope model is this cell's
+    elongation = drive_config(make_config(base, overrides={"simulation.damping_rate": "elongation",
+                                                           "mechanism.rope_damping": 300.0}))
+    frame = ObservationBuilder(elongation, 1).frame_dim
+    law = [slot * frame + frame - 1 for slot in range(2)]  # the law is the last entry of each frame (history 1)
+
+    def told_dldt(task, step):
+        obs = task.observation()
+        assert (obs[:, law] == 1.0).all()  # drive() tells the truth: the elongation law
+        obs[:, law] = -1.0
+        return agent.act(obs)
+
+    for told, sees in ((told_configured[1], told_dldt), (told_cell[1], policy_controller(agent.act))):
+        q = quality(drive(elongation, sees, anchors), elongation.environment.target)
+        for key in ("valid_fraction", "short_drives", "directionality", "progress"):
+            # float32 policy: a batch of 6 and of 3 robots round apart (measured 1e-8)
+            assert told[key] == pytest.approx(q[key], abs=1e-6), key
+    assert told_configured[1] != told_cell[1]
+    with pytest.raises(ValueError, match="told_rope_model"):
+        drive_cells(dcfg, policy_controller(agent.act), anchors, cells, told_rope_model="identified")
 
 
 def test_robustness_command_writes_table_json_and_png(tmp_path):

@@ -25,6 +25,7 @@ from cdpr_ti.apps.planner import PlannedController
 from cdpr_ti.apps.drive_quality import SHORT_DRIVE_SHARE, Controller, drive_config, evaluation_anchors, policy_controller
 from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.config import Config
+from cdpr_ti.envs.observation import configured_rope_model
 from cdpr_ti.envs.sensors import SensorSettings
 from cdpr_ti.envs.task import DriveTask
 from cdpr_ti.sim.model import RobotPhysics
@@ -35,6 +36,7 @@ SENSOR_LEVELS = {
     "noisy": {"pose_noise_mm": 1.0, "pose_noise_deg": 0.1, "tension_noise": 0.5},
 }
 CELL_KEYS = ("reading", "damping", "stiffness", "sensors", "delay")
+TOLD_ROPE_MODELS = ("cell", "configured")  # what an agent observing the rope model is told in a cell
 
 
 @dataclass(frozen=True)
@@ -99,13 +101,18 @@ def displacement_metrics(start: np.ndarray, end: np.ndarray, target) -> tuple[fl
 
 
 def drive_cells(cfg: Config, controller: Controller, anchors: np.ndarray, cells: list[dict],
-                on_step: Callable[[int, int], None] | None = None) -> list[dict]:
+                on_step: Callable[[int, int], None] | None = None, told_rope_model: str = "cell") -> list[dict]:
     """Drive the robots ``anchors`` (R, n, 3) in every cell with ``controller`` (for R * len(cells) robots,
-    cell-major) in one simulation of ``cfg`` (a drive configuration); one metrics dict per cell."""
+    cell-major) in one simulation of ``cfg`` (a drive configuration); one metrics dict per cell.
+    ``told_rope_model``: what an agent observing ``environment.observation.rope_model`` is told, its cell's rope
+    model ('cell', an identified rig) or ``cfg``'s in every cell ('configured', a rig nobody identified)."""
+    if told_rope_model not in TOLD_ROPE_MODELS:
+        raise ValueError(f"told_rope_model: {told_rope_model!r} is not one of {', '.join(TOLD_ROPE_MODELS)}")
     R, C = len(anchors), len(cells)
     physics, sensors = cell_robots(cells, R)
+    told = configured_rope_model(cfg, R * C) if told_rope_model == "configured" else None
     task = DriveTask(cfg, R * C, anchors=np.tile(np.asarray(anchors, dtype=float), (C, 1, 1)), physics=physics,
-                     sensors=sensors)
+                     sensors=sensors, told_rope_model=told)
     task.reset()
     T = task.max_steps
     start = task.pose()[:, :3].copy()
@@ -157,6 +164,7 @@ class Grid:
     axes: GridAxes
     rows: list[dict] = field(default_factory=list)  # one per driver and cell: label, kind, speed + cell + metrics
     wall_s: float = 0.0
+    told_rope_model: str = "cell"
 
 
 def grid_drivers(cfg: Config, agents: list[tuple[str, object]], anchors: np.ndarray, baselines: bool = True) -> list[Driver]:
@@ -183,8 +191,10 @@ def grid_drivers(cfg: Config, agents: list[tuple[str, object]], anchors: np.ndar
 
 
 def robustness_grid(cfg: Config, agents: list[tuple[str, object]], axes: GridAxes = GridAxes(), baselines: bool = True,
-                    on_progress: Callable[[str, int, int, int, int], None] | None = None) -> Grid:
-    """Every driver on ``evaluation.robots`` robots of ``evaluation.seed`` in every cell of ``axes``.
+                    on_progress: Callable[[str, int, int, int, int], None] | None = None,
+                    told_rope_model: str = "cell") -> Grid:
+    """Every driver on ``evaluation.robots`` robots of ``evaluation.seed`` in every cell of ``axes``; agents that
+    observe the rope model are told ``told_rope_model`` (see :func:`drive_cells`).
 
     ``on_progress(label, driver, drivers, step, steps)``. Raises ValueError naming a bad axis."""
     bad = axes.problems()
@@ -194,10 +204,10 @@ def robustness_grid(cfg: Config, agents: list[tuple[str, object]], axes: GridAxe
     anchors = evaluation_anchors(cfg, cfg.evaluation.robots, cfg.evaluation.seed)
     cells = axes.cells()
     drivers = grid_drivers(cfg, agents, anchors, baselines)
-    grid = Grid(cfg, axes)
+    grid = Grid(cfg, axes, told_rope_model=told_rope_model)
     for j, d in enumerate(drivers):
         step_cb = (lambda t, T, j=j, d=d: on_progress(d.label, j, len(drivers), t, T)) if on_progress else None
-        for row in drive_cells(d.cfg, d.controller(len(cells)), anchors, cells, step_cb):
+        for row in drive_cells(d.cfg, d.controller(len(cells)), anchors, cells, step_cb, told_rope_model):
             grid.rows.append({"driver": d.label, "kind": d.kind, "speed": d.speed, **row})
     grid.wall_s = time.perf_counter() - start
     return grid
@@ -227,7 +237,8 @@ def summary(grid: Grid) -> dict:
                              "worst_valid_fraction": worst["valid_fraction"], "worst_cell": {k: worst[k] for k in CELL_KEYS},
                              "min_progress": min(r["progress"] for r in rows)}
     return {"robots": grid.config.evaluation.robots, "seed": grid.config.evaluation.seed, "axes": asdict(grid.axes),
-            "bar": {"valid_fraction": 0.95, "progress_m": 0.4}, "wall_s": grid.wall_s, "drivers": per_driver,
+            "bar": {"valid_fraction": 0.95, "progress_m": 0.4}, "told_rope_model": grid.told_rope_model,
+            "wall_s": grid.wall_s, "drivers": per_driver,
             "rows": grid.rows}
 
 

@@ -109,10 +109,13 @@ class DriveTask:
     drawn per ``randomization.sensors`` where the robots are drawn). Drawn robots get new physics and sensor
     settings whenever their anchors are redrawn. The observation and the compensator see the sensors' delayed,
     noisy measurements (:mod:`cdpr_ti.envs.sensors`); constraints and reward use the true state.
+    ``told_rope_model`` (num_envs robots): the rope model the observation reports (``observation.rope_model``) in
+    place of each robot's own, as a rig reports its configured one.
     """
 
     def __init__(self, cfg: Config, num_envs: int, anchors: np.ndarray | None = None, frame_yaw: float = 0.0,
-                 physics: RobotPhysics | None = None, sensors: SensorSettings | None = None):
+                 physics: RobotPhysics | None = None, sensors: SensorSettings | None = None,
+                 told_rope_model: RobotPhysics | None = None):
         self.cfg = cfg
         self.num_envs = num_envs
         self.frame_yaw = float(frame_yaw)
@@ -142,6 +145,7 @@ class DriveTask:
         self.compensate = compensator_active(cfg)
         self.measured_pose = np.zeros((num_envs, 6))  # what the controller saw last: robot frame, m and rad
         self.measured_tension = np.zeros((num_envs, self.n))  # N
+        self.told_rope_model = told_rope_model
 
     # -- observation ------------------------------------------------------------------------------
     def pose(self) -> np.ndarray:
@@ -153,7 +157,8 @@ class DriveTask:
         """(N, frame_dim) observation frame of measured pose (N, 6) and tensions (N, n) (None: the true ones), see
         :mod:`cdpr_ti.envs.observation`."""
         tension = self.sim.tension if tension is None else tension
-        return self.observations.frame(pose, tension, self.sim.rope_command, self.last_action, self.sim.physics)
+        rope_model = self.sim.physics if self.told_rope_model is None else self.told_rope_model
+        return self.observations.frame(pose, tension, self.sim.rope_command, self.last_action, rope_model)
 
     def _measure(self, mask: np.ndarray | None = None) -> np.ndarray:
         """Take the sensors' measurements for the robots in ``mask`` (all if None); returns the (N, frame_dim) frame."""
