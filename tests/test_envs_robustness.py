@@ -261,6 +261,8 @@ def test_robustness_command_writes_table_json_and_png(tmp_path):
     runner = CliRunner()
     bad = runner.invoke(app, ["robustness", "--preset", "paper", "--readings", "geometric,literal"])
     assert bad.exit_code == 2 and "--readings" in bad.output
+    bad = runner.invoke(app, ["robustness", "--preset", "paper", "--told-rope-model", "identified"])
+    assert bad.exit_code == 2 and "told-rope-model" in bad.output and "cell, configured" in bad.output
     result = runner.invoke(app, [
         "robustness", "--preset", "paper", "--robots", "2", "--damping", "300", "--stiffness", "10000",
         "--sensors", "noisy", "--delays", "0,1", "--set", "evaluation.baseline_speeds=[0.002]",

@@ -31,10 +31,10 @@ STIFFNESS_REFERENCE = 1e4  # N/m
 def rope_model_features(physics: RobotPhysics, quantities: list[str]) -> np.ndarray:
     """(N, len(quantities)) float of the named quantities in :data:`ROPE_MODEL_QUANTITIES` order: the law (+1
     elongation rate, -1 dL/dt), log10(c / 300 N s/m), log10(k / 1e4 N/m)."""
-    columns = {"law": lambda: np.where(physics.total_rate, 1.0, -1.0),
-               "damping": lambda: np.log10(physics.damping / DAMPING_REFERENCE),
-               "stiffness": lambda: np.log10(physics.stiffness / STIFFNESS_REFERENCE)}
-    return np.stack([columns[q]() for q in ROPE_MODEL_QUANTITIES if q in quantities], axis=1)
+    features = {"law": np.where(physics.total_rate, 1.0, -1.0),
+                "damping": np.log10(physics.damping / DAMPING_REFERENCE),
+                "stiffness": np.log10(physics.stiffness / STIFFNESS_REFERENCE)}
+    return np.stack([features[q] for q in ROPE_MODEL_QUANTITIES if q in quantities], axis=1)
 
 
 def configured_rope_model(cfg: Config, num: int = 1) -> RobotPhysics:
