@@ -7,7 +7,7 @@
 
 Trains one agent per target and seed with the default configuration (or --preset, e.g. robust; plus any --set) and reads its evaluation
 rows (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator): the
-first row whose latest, averaged or slow-averaged actor meets the goal (valid points >= 98%, directionality
+first row whose latest, averaged or slow-averaged actor meets training.goal (by default: valid points >= 98%, directionality
 >= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best
 policy is then checked on 100 held-out robots (seed 999) at the nominal physics, with the issue's full nominal
 bar (also <= 2 drives under 150 points and |alpha|, |beta| <= 0.3 rad over valid points); with --grid also on the
@@ -40,22 +40,17 @@ from cdpr_ti import run_dir as rd
 from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL, drive_config, evaluation_anchors, policy_controller
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_grid
-from cdpr_ti.apps.train import PAPER_TARGETS, row_qualities, train
+from cdpr_ti.apps.train import PAPER_TARGETS, meets_goal, row_qualities, train
 from cdpr_ti.config import load_config
 
-GOAL = {"valid_fraction": 0.98, "directionality": 0.9, "progress": 0.5}
-NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most, beside GOAL's at-least figures
+NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most, beside training.goal's at-least figures
 PAPER_EPISODES, PAPER_WALL_S = 800, 30 * 60
 NOMINAL_CELL = {"sensors": "none", "delay": 0}  # with the configuration's own k, c and rope-law reading
 
 
-def meets_goal(quality: dict) -> bool:
-    return all(quality[key] >= value for key, value in GOAL.items())
-
-
-def goal_quality(row: dict) -> dict | None:
+def goal_quality(row: dict, goal) -> dict | None:
     """The quality of the row's latest, averaged or slow-averaged actor that meets the goal (None if none does)."""
-    return next((q for q in row_qualities(row).values() if meets_goal(q)), None)
+    return next((q for q in row_qualities(row).values() if meets_goal(q, goal)), None)
 
 
 def run_one(overrides: list[str], run_dir: Path, preset: str | None = None) -> dict:
@@ -64,7 +59,7 @@ def run_one(overrides: list[str], run_dir: Path, preset: str | None = None) -> d
     summary = train(cfg, run_dir)
     wall = time.perf_counter() - start
     rows = rd.read_metrics(run_dir / rd.METRICS_FILE)
-    first = next(({**r, **goal_quality(r)} for r in rows if goal_quality(r)), None)
+    first = next(({**r, **goal_quality(r, cfg.training.goal)} for r in rows if goal_quality(r, cfg.training.goal)), None)
     agent = Agent.load(run_dir, which="best")
     held_out = held_out_nominal(cfg, agent)
     return {"cfg": cfg, "wall_s": wall, "summary": summary, "first_goal": first, "best": summary["best"],
@@ -77,7 +72,7 @@ def held_out_nominal(cfg, agent) -> dict:
     cell = {"reading": cfg.simulation.damping_rate, "damping": cfg.mechanism.rope_damping,
             "stiffness": cfg.mechanism.rope_stiffness, **NOMINAL_CELL}
     row = drive_cells(dcfg, policy_controller(agent.act), evaluation_anchors(dcfg, 100, 999), [cell])[0]
-    row["nominal_goal"] = meets_goal(row) and all(row[k] <= v for k, v in NOMINAL_BAR.items())
+    row["nominal_goal"] = meets_goal(row, cfg.training.goal) and all(row[k] <= v for k, v in NOMINAL_BAR.items())
     return row
 
 

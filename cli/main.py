@@ -131,13 +131,14 @@ def train(
     """Train DDPG agents against the batched simulator; writes a run directory per agent.
 
     --resume DIR goes on from DIR's last checkpoint with DIR's config.toml (a run killed before its first
-    checkpoint starts over); --set training.total_steps=N extends it, nothing else may change. With several
+    checkpoint starts over); --set training.total_steps=N (or training.stop_at_goal=false for a run that stopped
+    at its goal) extends it, nothing else may change. With several
     --seeds the table names, per target, the run whose best policy ranks first (under training.selection =
     'robust': the most corner cells met): the training seed often decides more than any setting."""
     import time as _time
 
     from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
-    from cdpr_ti.apps.train import PAPER_TARGETS, run_to_keep, training_device, unvaried_rope_model
+    from cdpr_ti.apps.train import PAPER_TARGETS, RESUME_CHANGES, run_to_keep, training_device, unvaried_rope_model
     from cdpr_ti.run_dir import has_checkpoint
 
     if resume is not None:
@@ -146,11 +147,11 @@ def train(
         for option, value in given.items():
             if value is not None:
                 fail([(option, "cannot be combined with --resume: a resumed run keeps its own config.toml and folder "
-                       "(only --set training.total_steps=N may extend it)")])
+                       "(only --set training.total_steps=N or training.stop_at_goal=false may extend it)")])
         for item in set_ or []:
-            if item.split("=", 1)[0].strip() != "training.total_steps":
-                fail([(f"--set {item}", "cannot be combined with --resume: only training.total_steps may change "
-                       "(to extend the run)")])
+            if item.split("=", 1)[0].strip() not in RESUME_CHANGES:
+                fail([(f"--set {item}", f"cannot be combined with --resume: only {' and '.join(RESUME_CHANGES)} may "
+                       "change (to extend the run)")])
         if not resume.is_dir():
             fail([("--resume", f"no such run directory: {resume}")])
         jobs = [(load_run_config(resume, set_, "--resume"), resume)]
@@ -202,6 +203,8 @@ def train(
             corners = f", {b['corner_cells_met']} of 16 corner cells" if "corner_cells_met" in b else ""
             table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')}{corners})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
                           f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
+        if s.get("stopped_at_goal"):
+            table.add_row(f"  stopped at {s['steps']:,}: best meets training.goal", "", "", "", "", "")
     out.print(table)
     by_target: dict[tuple, dict] = {}
     for job_cfg, folder, s in trained:

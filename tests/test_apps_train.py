@@ -130,6 +130,27 @@ def test_a_torn_metrics_line_does_not_stop_a_resume(tmp_path):
     assert sum(path.stat().st_size for _, path in rd.ReplayStore(run, 1).chunks()) == 768 * 4 * rd.read_manifest(run)["row_floats"]
 
 
+EVERY_POLICY_MEETS = ["training.goal.valid_fraction=0", "training.goal.directionality=-1", "training.goal.progress=-1e9"]
+
+
+def test_stop_at_goal_ends_the_run_where_its_best_policy_meets_the_goal_and_a_resume_can_go_on(tmp_path):
+    run = tmp_path / "run"
+    summary = train(load_config(overrides=[*LIFE, *EVERY_POLICY_MEETS, "training.stop_at_goal=true"]), run)
+    assert summary["stopped_at_goal"] and summary["steps"] == 384  # the first of its two evaluations
+    rows, _ = assert_run_agrees(run)
+    assert [r["steps"] for r in rows] == [384] and rd.load_checkpoint(run)["steps"] == 384
+    # Resumed as it is, the run has ended; with the stop turned off it goes on to total_steps.
+    assert invoke("train", "--resume", str(run)).exit_code == 0
+    assert [r["steps"] for r in rd.read_metrics(run / rd.METRICS_FILE)] == [384]
+    result = invoke("train", "--resume", str(run), "--set", "training.stop_at_goal=false")
+    assert result.exit_code == 0, result.output
+    rows, summary = assert_run_agrees(run)
+    assert [r["steps"] for r in rows] == [384, 768] and not summary["stopped_at_goal"]
+    # A goal no policy meets leaves the run to total_steps.
+    summary = train(load_config(overrides=[*LIFE, "training.goal.progress=10", "training.stop_at_goal=true"]), tmp_path / "far")
+    assert summary["steps"] == 768 and not summary["stopped_at_goal"]
+
+
 def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path):
     """A critic learning rate of 1e30: Adam moves every weight by ~1e30 in its first step, the next loss overflows
     float32. Checkpoints at 64 and 128 transitions, learning from 136."""

@@ -3,7 +3,8 @@
 The run directory and how it survives a kill at any point: :mod:`cdpr_ti.run_dir`. ``best_policy.pt`` is the
 best-scoring policy of all evaluations (the latest actor, the averaged target actor or a slower average of the
 actor kept for evaluation only; ranked as ``training.selection`` says: :func:`selection_rank`); it is recorded in
-each checkpoint and written right after it.
+each checkpoint and written right after it. With ``training.stop_at_goal`` the run ends at the first evaluation
+after which that policy meets ``training.goal`` (:func:`meets_goal`), with a checkpoint there.
 """
 
 from __future__ import annotations
@@ -78,6 +79,11 @@ def run_to_keep(bests: dict, training) -> object:
     return max(bests, key=lambda run: selection_rank(bests[run], training))
 
 
+def meets_goal(q: dict, goal) -> bool:
+    """Whether drive quality ``q`` meets ``goal`` (a configuration's ``training.goal``): each figure at least."""
+    return all(q[name] >= value for name, value in goal.model_dump().items())
+
+
 def row_qualities(row: dict) -> dict[str, dict]:
     """The drive quality of each policy a metrics.jsonl row scored, in scoring order: the row itself holds the
     latest actor's, ``averaged`` and ``slow_averaged`` the two averages' (when present)."""
@@ -119,17 +125,20 @@ def unvaried_rope_model(cfg: Config) -> list[str]:
     return [q for q in cfg.environment.observation.rope_model if not varied[q]]
 
 
+RESUME_CHANGES = ("training.total_steps", "training.stop_at_goal")  # where a run ends: what a resume may change
+
+
 def resumed_config(stored: Config, asked: Config | None) -> Config:
-    """The configuration of a resumed run: the stored one, with ``training.total_steps`` taken from ``asked``
-    (extending a run is the one change a resume accepts); any other difference is a ConfigError naming it."""
+    """The configuration of a resumed run: the stored one, with ``RESUME_CHANGES`` taken from ``asked`` (extending
+    a run is the one change a resume accepts); any other difference is a ConfigError naming it."""
     if asked is None:
         return stored
     before, after = flatten(stored.model_dump()), flatten(asked.model_dump())
     changed = [key for key in sorted(before.keys() | after.keys())
-               if before.get(key) != after.get(key) and key != "training.total_steps"]
+               if before.get(key) != after.get(key) and key not in RESUME_CHANGES]
     if changed:
         raise ConfigError([(key, f"cannot change when resuming (the run has {before.get(key)!r}); only "
-                            "training.total_steps can (to extend the run)") for key in changed])
+                            f"{' and '.join(RESUME_CHANGES)} can (to extend the run)") for key in changed])
     return asked
 
 
@@ -183,6 +192,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     slow_actor = copy.deepcopy(agent.actor) if tr.slow_average_tau > 0 else None
     noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
     steps, episodes, update_credit = 0, 0, 0.0
+    at_goal = False  # best_policy.pt meets training.goal and training.stop_at_goal ends the run
     returns: list[float] = []
     best, best_policy = None, None  # {"steps", "actor", quality...} and the policy file's content of best_policy.pt
     latest_quality = None
@@ -203,6 +213,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         steps, episodes, noise.std, wall_before = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt["wall_s"]
         noise.state.copy_(ckpt["noise_state"])
         best, best_policy, latest_quality = ckpt["best"], ckpt["best_policy"], ckpt["latest_quality"]
+        at_goal = tr.stop_at_goal and best is not None and meets_goal(best, tr.goal)  # the run had ended there
         gen.set_state(ckpt["generator"])
         rd.keep_metrics_until(metrics_path, steps)  # rows logged after the checkpoint belong to work redone now
         (run_dir / rd.SUMMARY_FILE).unlink(missing_ok=True)  # written again when the run ends
@@ -265,7 +276,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         write_policy_files()
         store.forget_before(buffer.added - buffer.capacity)
 
-    while steps < tr.total_steps:
+    while steps < tr.total_steps and not at_goal:
         if buffer.size < ag.learning_starts:
             action = torch.rand((tr.num_envs, act_dim), generator=gen) * 2 - 1
         else:
@@ -317,14 +328,16 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                     best_policy = rd.policy_blob(candidates[name], obs_dim, act_dim, ag.hidden)  # written at the checkpoint
             rd.append_metrics(metrics_path, row)
             next_eval += tr.eval_every
-        if steps >= next_ckpt or steps >= tr.total_steps:
+            at_goal = tr.stop_at_goal and meets_goal(best, tr.goal)
+        if steps >= next_ckpt or steps >= tr.total_steps or at_goal:
             save_checkpoint()
             next_ckpt += tr.checkpoint_every
         if on_progress:
             rate = (steps - start_steps) / max(time.perf_counter() - start, 1e-9)
             on_progress(Progress(steps, tr.total_steps, episodes, rate,
                                  float(np.mean(returns[-100:])) if returns else float("nan"), latest_quality))
-    summary = {"steps": steps, "episodes": episodes, "wall_s": wall_s(), **(latest_quality or {}), "best": best}
+    summary = {"steps": steps, "episodes": episodes, "wall_s": wall_s(), **(latest_quality or {}), "best": best,
+               "stopped_at_goal": at_goal}
     atomic_write_text(run_dir / rd.SUMMARY_FILE, json.dumps(summary, indent=2))
     return summary
 

@@ -394,6 +394,16 @@ class Agent(Section):
     learning_starts: Annotated[int, Field(ge=0)] = Field(5000, description="Transitions collected before learning.")
 
 
+class DriveGoal(Section):
+    """The drive quality a trained agent aims for on the evaluation robots (the paper's, Section 4)."""
+
+    valid_fraction: Annotated[float, Field(ge=0, le=1)] = Field(0.98, description="Valid points of all planned, at least.")
+    directionality: Annotated[float, Field(ge=-1, le=1)] = Field(
+        0.9, description="Mean cosine between each drive's displacement and the direction to the target, at least."
+    )
+    progress: float = Field(0.5, description="Mean displacement toward the target, at least, m.")
+
+
 class Training(Section):
     """How `cdpr-ti train` runs."""
 
@@ -428,6 +438,11 @@ class Training(Section):
     slow_average_tau: Annotated[float, Field(ge=0, le=1)] = Field(
         2.5e-4, description="Rate per actor update of a slow Polyak average of the actor, scored at every evaluation "
         "as a candidate for best_policy.pt and never used in the updates (0: off)."
+    )
+    goal: DriveGoal = Field(default_factory=DriveGoal)
+    stop_at_goal: bool = Field(
+        False, description="End the run at the first evaluation after which best_policy.pt meets training.goal "
+        "(a checkpoint and the policy files are written there; total_steps stays the cap)."
     )
     eval_seed: int = Field(12345, description="Seed of the evaluation robots (differs from training).")
     seed: int = Field(0, description="Seed of networks, noise and training robots.")
