@@ -8,11 +8,10 @@ from typing import Annotated, Optional
 
 import typer
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from cli.common import (ConfigOpt, PresetOpt, SetOpt, check_output_path, driving_config, err, fail, load_agent, out,
-                        warn_compensator_changes)
+                        progress_bar, warn_compensator_changes)
 
 
 def _values(option: str, text: str | None, convert, default: tuple) -> tuple:
@@ -112,8 +111,7 @@ def register(app: typer.Typer) -> None:
         warn_compensator_changes(cfg, agents)
         cells = len(axes.cells())
         err.print(f"{cells} cells x {cfg.evaluation.robots} robots = {cells * cfg.evaluation.robots:,} robots per driver")
-        with Progress(TextColumn("[bold]robustness"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                      TimeElapsedColumn(), console=err, transient=True) as bar:
+        with progress_bar("robustness", transient=True) as bar:
             task = bar.add_task("grid", total=None, info="")
             grid = robustness_grid(cfg, agents, axes, baselines=not no_baselines, told_rope_model=told_rope_model,
                                    on_progress=lambda label, j, n, t, T: bar.update(
