@@ -263,9 +263,10 @@ def test_a_small_training_beats_the_untrained_agent(tmp_path):
 
     A training run is chaotic: CPU kernels (AVX2 / AVX-512) and thread counts give other trajectories, so only
     what any correct implementation reaches by a wide margin is asserted. Measured with one thread on an AVX-512
-    Xeon: the latest actor reached directionality 0.90 / 0.99 and progress 0.076 / 0.34 m under
-    ATEN_CPU_CAPABILITY=avx2 or avx512 (identical) / default, an untrained actor -0.67 / -0.60 and -0.04 m, zero
-    commands 0.00 and 0.00 m. Valid points (94% / 78%, and 26% on another machine) are not asserted.
+    Xeon (128 x 128 networks, the default since 0.3): the latest actor reached directionality 0.84 / 0.98 and
+    progress 0.146 / 0.182 m under ATEN_CPU_CAPABILITY=avx2 or avx512 (identical) / default, an untrained actor
+    -0.50 / -0.70 and -0.01 m (with 256 x 256: 0.90 / 0.99 and 0.076 / 0.34 m). Valid points (36% / 48%; with
+    256 x 256 94% / 78%, and 26% on another machine) are not asserted.
     """
     cfg = load_config(overrides=["training.total_steps=120000", "training.eval_every=120000", "training.eval_robots=50"])
     summary = train(cfg, tmp_path / "run")

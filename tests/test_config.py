@@ -48,7 +48,7 @@ def test_robust_preset_is_the_paper_robot_with_the_robust_recipe_as_measured():
               "randomization.sensors.tension_delay=[0,2]", "randomization.sensors.pose_noise_mm=[0,1]",
               "randomization.sensors.pose_noise_deg=[0,0.1]", "randomization.sensors.tension_noise=[0,0.5]",
               "compensator.gain=3e-5", "randomization.physics.stiffness=[5000,20000]", "training.selection=robust",
-              "training.total_steps=1000000"]
+              "training.total_steps=1000000", "agent.hidden=[256,256]"]
     assert load_config(preset="robust").model_dump() == load_config(preset="paper", overrides=recipe).model_dump()
 
 

@@ -364,7 +364,7 @@ class Compensator(Section):
 class Agent(Section):
     """DDPG hyper-parameters (paper Table 2 where it gives them)."""
 
-    hidden: list[Annotated[int, Field(ge=1)]] = Field([256, 256], description="Hidden layer widths of actor and critic.")
+    hidden: list[Annotated[int, Field(ge=1)]] = Field([128, 128], description="Hidden layer widths of actor and critic.")
     actor_lr: Positive = Field(3.0e-4, description="ActorLearnRate.")
     critic_lr: Positive = Field(1.0e-3, description="CriticLearnRate.")
     gamma: Annotated[float, Field(ge=0, le=1)] = Field(0.99, description="Discount factor (paper: 1).")
