@@ -21,7 +21,7 @@ install: $(VENV)/.installed
 
 demo: install
 	rm -rf runs/demo
-	$(VENV)/bin/cdpr-ti train --target 0.8,0,0.75 --set training.stop_at_goal=true -o runs/demo
+	$(VENV)/bin/cdpr-ti train --target 0.8,0,0.75 --set training.stop_at_goal=true --set training.total_steps=1000000 -o runs/demo
 	$(VENV)/bin/cdpr-ti evaluate runs/demo --rrd recordings/demo.rrd --png recordings/demo.png
 
 # The fast suite, then the slow checks (a real small training end to end, lifecycle kills) as their own step.
