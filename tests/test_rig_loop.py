@@ -90,9 +90,12 @@ def test_rig_drive_against_the_noise_free_twin_follows_the_simulated_drive_of_th
     assert steps == min(int(reference.valid_steps[0]), cfg.environment.max_steps) or outcome.result.skipped
     points = slice(0, steps + 1)
     # Same robot, same policy: the trajectories agree to float precision and the DAQ's 1 mN resolution, except
-    # where a loaded machine delays a twin tick past the loop's read (the loop then sees the previous sample).
+    # where a loaded machine delays a twin tick past the loop's read (the loop then sees the previous sample; seen
+    # at the first step too). The first command comes from the robot at rest, before any tick can slip: exactly.
+    first = np.abs(rig_drive.rope_commands[0, 1] - reference.rope_commands[0, 1]).max()
+    assert first < 1e-6, first
     gap = np.abs(rig_drive.poses[0, points] - reference.poses[0, points]).max(axis=1)
-    assert gap[1] < 1e-5 and gap.max() < 2e-3, gap  # the first step exactly; later a slip costs about one step
+    assert gap.max() < 2e-3, gap  # a slip costs about one step
     np.testing.assert_allclose(rig_drive.tensions[0, points], reference.tensions[0, points], atol=2.0)
     np.testing.assert_allclose(rig_drive.rope_commands[0, points], reference.rope_commands[0, points], atol=2e-3)
     moved = np.linalg.norm(reference.positions[0, steps] - reference.positions[0, 0])
