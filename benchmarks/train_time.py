@@ -59,7 +59,7 @@ def run_one(overrides: list[str], run_dir: Path, preset: str | None = None) -> d
     summary = train(cfg, run_dir)
     wall = time.perf_counter() - start
     rows = rd.read_metrics(run_dir / rd.METRICS_FILE)
-    first = next(({**r, **goal_quality(r, cfg.training.goal)} for r in rows if goal_quality(r, cfg.training.goal)), None)
+    first = next(({**r, **q} for r in rows if (q := goal_quality(r, cfg.training.goal))), None)
     agent = Agent.load(run_dir, which="best")
     held_out = held_out_nominal(cfg, agent)
     return {"cfg": cfg, "wall_s": wall, "summary": summary, "first_goal": first, "best": summary["best"],

@@ -193,6 +193,9 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     noise = ExplorationNoise(ag.noise, tr.num_envs, act_dim, ag.noise_std, ag.noise_decay, ag.noise_min_std, ag.ou_theta, gen)
     steps, episodes, update_credit = 0, 0, 0.0
     at_goal = False  # best_policy.pt meets training.goal and training.stop_at_goal ends the run
+
+    def goal_ends_run() -> bool:
+        return tr.stop_at_goal and best is not None and meets_goal(best, tr.goal)
     returns: list[float] = []
     best, best_policy = None, None  # {"steps", "actor", quality...} and the policy file's content of best_policy.pt
     latest_quality = None
@@ -213,7 +216,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
         steps, episodes, noise.std, wall_before = ckpt["steps"], ckpt["episodes"], ckpt["noise_std"], ckpt["wall_s"]
         noise.state.copy_(ckpt["noise_state"])
         best, best_policy, latest_quality = ckpt["best"], ckpt["best_policy"], ckpt["latest_quality"]
-        at_goal = tr.stop_at_goal and best is not None and meets_goal(best, tr.goal)  # the run had ended there
+        at_goal = goal_ends_run()  # the run had ended there
         gen.set_state(ckpt["generator"])
         rd.keep_metrics_until(metrics_path, steps)  # rows logged after the checkpoint belong to work redone now
         (run_dir / rd.SUMMARY_FILE).unlink(missing_ok=True)  # written again when the run ends
@@ -328,7 +331,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                     best_policy = rd.policy_blob(candidates[name], obs_dim, act_dim, ag.hidden)  # written at the checkpoint
             rd.append_metrics(metrics_path, row)
             next_eval += tr.eval_every
-            at_goal = tr.stop_at_goal and meets_goal(best, tr.goal)
+            at_goal = goal_ends_run()
         if steps >= next_ckpt or steps >= tr.total_steps or at_goal:
             save_checkpoint()
             next_ckpt += tr.checkpoint_every
