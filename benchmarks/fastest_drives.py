@@ -27,14 +27,10 @@ from rich.table import Table
 
 from cdpr_ti.apps.drive_quality import evaluation_anchors
 from cdpr_ti.apps.envelope import path_arrival_times, path_speed_limits, progress_within, tilt_paths
-from cdpr_ti.apps.train import PAPER_TARGETS
+from cdpr_ti.apps.train import parse_targets
 from cdpr_ti.config import load_config
 
 GOAL_PROGRESS = 0.5  # m, the drive goal's progress
-
-
-def parse_targets(text: str) -> list[tuple[float, ...]]:
-    return list(PAPER_TARGETS) if text == "paper" else [tuple(float(v) for v in t.split(",")) for t in text.split(";")]
 
 
 def robot_progress(cfg, anchors, paths, target, points, accel, floor) -> np.ndarray:

@@ -40,7 +40,7 @@ from cdpr_ti import run_dir as rd
 from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL, drive_config, evaluation_anchors, policy_controller
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_grid
-from cdpr_ti.apps.train import PAPER_TARGETS, meets_goal, row_qualities, train
+from cdpr_ti.apps.train import meets_goal, parse_targets, row_qualities, train
 from cdpr_ti.config import load_config
 
 NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most, beside training.goal's at-least figures
@@ -80,12 +80,6 @@ def fmt_quality(q: dict) -> str:
     tilt = f", tilt {q['max_tilt']:.2f} rad" if "max_tilt" in q else ""
     return (f"{q['valid_fraction']:.1%} valid, {q['short_drives']} {SHORT_DRIVE_LABEL}, dir {q['directionality']:.2f}, "
             f"{q['progress']:.3f} m{tilt}")
-
-
-def parse_targets(text: str) -> list[tuple[float, ...]]:
-    if text == "paper":
-        return [tuple(t) for t in PAPER_TARGETS]
-    return [tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip()]
 
 
 def grid_figures(cfg, agent) -> dict:

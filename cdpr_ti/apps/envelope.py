@@ -1,4 +1,4 @@
-"""The fastest drive the rope physics allows along a path: a reference for the progress any controller can make.
+"""The fastest drive the rope physics allows along a path, for a controller that knows the robot exactly.
 
 Quasi-static and with the robot known exactly. The platform follows a path pose(s), s the distance covered
 toward the target (m), at speed ds/dt while rope tensions f balance gravity (W f + g = 0, inertia neglected)
@@ -25,7 +25,7 @@ from scipy.optimize import linprog
 
 from cdpr_ti.apps.planner import velocity_profile
 from cdpr_ti.config import Config
-from cdpr_ti.sim.geometry import active_axes, euler_to_matrix, gravity_wrench, rope_lengths, rotation_z, structure_matrix
+from cdpr_ti.sim.geometry import active_axes, gravity_wrench, pose_structure, rope_lengths, rotation_z
 
 FINITE_STEP = 1e-6  # m of arc for the central differences of the rope lengths
 
@@ -84,11 +84,8 @@ def path_speed_limits(cfg: Config, anchors: np.ndarray, path: TiltPath, target, 
     ahead, behind = arc + FINITE_STEP, np.maximum(arc - FINITE_STEP, 0.0)
     rates = (rope_lengths(mech, many, path.poses(cfg, target, ahead))
              - rope_lengths(mech, many, path.poses(cfg, target, behind))) / (ahead - behind)[:, None]  # dL/ds (P, n)
-    axes = list(active_axes(mech.dof))
-    rot = euler_to_matrix(poses[:, 3:])
-    com_local = np.asarray(mech.center_of_mass, dtype=float)
-    W = structure_matrix(many, np.asarray(mech.attachments) - com_local, poses[:, :3] + rot @ com_local, rot)[:, axes]
-    weight = -gravity_wrench(mech.mass, mech.gravity, 1)[0, axes]
+    W = pose_structure(mech, many, poses)  # (P, d, n)
+    weight = -gravity_wrench(mech.mass, mech.gravity, 1)[0, list(active_axes(mech.dof))]
     n = anchors.shape[0]
     winch = env.action_bound / env.control_period
     limits = np.zeros(count)
@@ -100,7 +97,7 @@ def path_speed_limits(cfg: Config, anchors: np.ndarray, path: TiltPath, target, 
             a_ub.append(np.concatenate([-np.eye(n), mech.rope_damping * rates[p][:, None]], axis=1))
             b_ub.append(np.full(n, -stretch))
         res = linprog(np.concatenate([np.zeros(n), [-1.0]]), A_ub=np.concatenate(a_ub), b_ub=np.concatenate(b_ub),
-                      A_eq=np.concatenate([W[p], np.zeros((len(axes), 1))], axis=1), b_eq=weight,
+                      A_eq=np.concatenate([W[p], np.zeros((len(weight), 1))], axis=1), b_eq=weight,
                       bounds=[(floor, mech.tension_max)] * n + [(0.0, None)], method="highs")
         limits[p] = -res.fun if res.status == 0 else 0.0
     return limits

@@ -31,6 +31,13 @@ from cdpr_ti.envs.vector import CDPRVectorEnv
 PAPER_TARGETS = [(0.8, 0.0, 0.75), (0.0, 0.8, 0.75), (0.4, -0.4, 0.75), (-0.4, -0.4, 0.75)]
 
 
+def parse_targets(text: str) -> list[tuple[float, ...]]:
+    """'paper' (the four paper targets) or 'x,y,z;x,y,z' in m -> target positions."""
+    if text == "paper":
+        return [tuple(t) for t in PAPER_TARGETS]
+    return [tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip()]
+
+
 @dataclass
 class Progress:
     """What the progress bar shows."""

@@ -184,6 +184,17 @@ def gravity_wrench(mass: float, gravity, num: int) -> np.ndarray:
     return w
 
 
+def pose_structure(mechanism, anchors: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """(N, d, n) structure matrices about the centre of mass, in the robot's active axes, for anchors (N, n, 3) m
+    and platform poses (N, 6) m and rad."""
+    poses = np.asarray(poses, dtype=float)
+    rot = euler_to_matrix(poses[:, 3:])
+    com_local = np.asarray(mechanism.center_of_mass, float)
+    b_com = np.asarray(mechanism.attachments, float) - com_local
+    W = structure_matrix(np.asarray(anchors, dtype=float), b_com, poses[:, :3] + rot @ com_local, rot)
+    return W[:, list(active_axes(mechanism.dof)), :]
+
+
 def tension_distribution(mechanism, anchors: np.ndarray, poses: np.ndarray, lower: np.ndarray | None = None) -> Pretension:
     """Static tensions holding the platform against gravity at given poses, per the mechanism's limits and margin.
 
@@ -191,16 +202,8 @@ def tension_distribution(mechanism, anchors: np.ndarray, poses: np.ndarray, lowe
     [F_min + margin, F_max - margin] that balance gravity (see :func:`solve_pretension`). ``lower`` (N, n) N
     raises the lower bound per rope (never below F_min + margin).
     """
-    anchors = np.asarray(anchors, dtype=float)
-    poses = np.asarray(poses, dtype=float)
-    num = anchors.shape[0]
-    rot = euler_to_matrix(poses[:, 3:])
-    com_local = np.asarray(mechanism.center_of_mass, float)
-    b_com = np.asarray(mechanism.attachments, float) - com_local
-    com = poses[:, :3] + rot @ com_local
-    axes = list(active_axes(mechanism.dof))
-    W = structure_matrix(anchors, b_com, com, rot)[:, axes, :]
-    ext = gravity_wrench(mechanism.mass, mechanism.gravity, num)[:, axes]
+    W = pose_structure(mechanism, anchors, poses)
+    ext = gravity_wrench(mechanism.mass, mechanism.gravity, len(W))[:, list(active_axes(mechanism.dof))]
     margin = mechanism.pretension_margin
     floor = mechanism.tension_min + margin
     if lower is not None:
