@@ -38,7 +38,7 @@ def test_presets_load(name, dof, ropes):
 
 
 def test_preset_list_is_the_shipped_ones():
-    assert set(PRESETS) == {"paper", "alt8", "planar4", "robust"}
+    assert set(PRESETS) == {"paper", "alt8", "planar4", "robust", "robust_law"}
 
 
 def test_robust_preset_is_the_paper_robot_with_the_robust_recipe_as_measured():
@@ -50,6 +50,13 @@ def test_robust_preset_is_the_paper_robot_with_the_robust_recipe_as_measured():
               "compensator.gain=3e-5", "randomization.physics.stiffness=[5000,20000]", "training.selection=robust",
               "training.total_steps=1000000", "agent.hidden=[256,256]"]
     assert load_config(preset="robust").model_dump() == load_config(preset="paper", overrides=recipe).model_dump()
+
+
+def test_robust_law_preset_is_the_rope_law_recipe_as_measured():
+    """The command of docs/robustness.md's *One agent for both rope laws* table, spelled out."""
+    recipe = ['environment.observation.rope_model=["law","stiffness"]', "randomization.physics.total_rate_share=0.5",
+              "training.total_steps=2000000"]
+    assert load_config(preset="robust_law").model_dump() == load_config(preset="robust", overrides=recipe).model_dump()
 
 
 def test_a_file_may_start_from_a_preset_that_starts_from_another(tmp_path):

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ValidationError
 
 from cdpr_ti.config.schema import Config
 
-PRESETS = ("paper", "alt8", "planar4", "robust")
+PRESETS = ("paper", "alt8", "planar4", "robust", "robust_law")
 
 
 class ConfigError(ValueError):
