@@ -41,10 +41,14 @@ from cdpr_ti.config import load_config, make_config
 GOAL_PROGRESS = 0.5  # m, the drive goal's progress
 
 
+def target_arc(cfg, target, points: int) -> np.ndarray:
+    """(points,) m of path from Pos0 to the distance of ``target`` (3,) m, where the speed limits are taken."""
+    return np.linspace(0.0, np.linalg.norm(np.asarray(target) - np.asarray(cfg.mechanism.initial_pose[:3])), points)
+
+
 def robot_progress(cfg, anchors, paths, target, points, accel, floor) -> np.ndarray:
     """(len(paths),) m toward ``target`` within the episode along each path, robot with ``anchors`` (n, 3)."""
-    pose0 = np.asarray(cfg.mechanism.initial_pose[:3], dtype=float)
-    arc = np.linspace(0.0, np.linalg.norm(np.asarray(target) - pose0), points)
+    arc = target_arc(cfg, target, points)
     duration = cfg.environment.max_steps * cfg.environment.control_period
     out = []
     for path in paths:
@@ -62,8 +66,7 @@ def drive_best_paths(cfg, anchors, paths, target, points, accel, floor, share) -
     base = mech.tension_min + mech.pretension_margin
     floor = base if floor is None else max(floor, base)
     margins = make_config(dcfg, overrides={"mechanism.tension_max": mech.tension_max - mech.pretension_margin})
-    pose0 = np.asarray(mech.initial_pose[:3], dtype=float)
-    arc = np.linspace(0.0, np.linalg.norm(np.asarray(target) - pose0), points)
+    arc = target_arc(cfg, target, points)
     fine = np.linspace(arc[0], arc[-1], 40 * points)  # the drive's timing on a fine grid: smooth rope commands
     clock = np.arange(env.max_steps + 1) * env.control_period
     poses, predicted = [], []
