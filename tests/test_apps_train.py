@@ -14,8 +14,10 @@ from cdpr_ti import load_config
 from cdpr_ti import run_dir as rd
 from cdpr_ti.agent import Agent
 import cdpr_ti.apps.train as train_module
+from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, still_controller
 from cdpr_ti.apps.train import (TrainingDiverged, evaluate_policy, row_qualities, score, selection_rank, train,
-                                unvaried_rope_model)
+                                training_config, unvaried_rope_model)
+from cdpr_ti.envs import CDPRVectorEnv
 from cdpr_ti.envs.observation import ObservationBuilder
 from cli.main import app
 
@@ -361,3 +363,19 @@ def test_training_is_deterministic_and_the_slow_average_follows_its_rate(tmp_pat
     assert all(r["slow_averaged"] == {k: r[k] for k in r["slow_averaged"]} for r in copy_rows)
     assert any(r["slow_averaged"] != c["slow_averaged"] for r, c in zip(first, copy_rows))
     assert rows("d", "training.slow_average_tau=0") == strip(first)
+
+
+def test_training_episodes_can_outlast_the_drives_that_score_them():
+    cfg = load_config(preset="paper", overrides={"environment.episode_duration": 0.25, "training.episode_duration": 0.5})
+    envs = CDPRVectorEnv(2, config=training_config(cfg), autoreset_mode="same_step")
+    envs.reset(seed=0)
+    truncated_at = None
+    for step in range(1, 31):  # a robot at rest at Pos0, compensator on: only the episode's end stops it
+        _, _, terminated, truncated, _ = envs.step(np.zeros((2, 8), dtype=np.float32))
+        assert not terminated.any()
+        if truncated.all():
+            truncated_at = step
+            break
+    envs.close()
+    assert truncated_at == 20  # 0.5 s at Ts = 25 ms
+    assert drive(drive_config(cfg), still_controller, evaluation_anchors(cfg, 2, 0)).max_steps == 10  # 0.25 s

@@ -52,14 +52,18 @@ class Progress:
 
 def training_config(cfg: Config) -> Config:
     """The environment settings while training: ``training.termination``, compensator per ``training.compensator``,
-    fixed nominal anchors or per-episode redraws as ``training.anchors`` says."""
+    fixed nominal anchors or per-episode redraws as ``training.anchors`` says, episodes of
+    ``training.episode_duration`` where set."""
     tr = cfg.training
-    return make_config(cfg, overrides={
+    overrides = {
         "environment.termination": tr.termination,
         "compensator.mode": "always" if tr.compensator else "off",
         "randomization.redraw": "reset" if tr.anchors == "per_episode" else "never",
         "randomization.seed": tr.seed,
-    })
+    }
+    if tr.episode_duration is not None:
+        overrides["environment.episode_duration"] = tr.episode_duration
+    return make_config(cfg, overrides=overrides)
 
 
 def score(q: dict, valid_floor: float = 0.0) -> tuple[bool, float]:

@@ -418,6 +418,10 @@ class Training(Section):
         "drive", description="Termination while training: 'drive' (all constraints) or the paper's 'train' (F_max only)."
     )
     compensator: bool = Field(True, description="Run the tension compensator in the training loop too (paper: only when driving).")
+    episode_duration: Positive | None = Field(
+        None, description="Training episode length, s (None: environment.episode_duration). Longer than the drive, "
+        "episodes also show the agent where a fast drive ends (past the target, at the workspace's edge); the "
+        "drive-quality evaluations keep environment.episode_duration.")
     eval_every: Annotated[int, Field(ge=1)] = Field(25_000, description="Transitions between drive-quality evaluations.")
     checkpoint_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between checkpoints.")
     eval_robots: Annotated[int, Field(ge=1)] = Field(300, description="Robots in each drive-quality evaluation.")
