@@ -33,10 +33,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
-from cdpr_ti.apps.envelope import path_arrival_times, path_speed_limits, progress_within, tilt_paths
-from cdpr_ti.apps.planner import PlannedController, rope_commands
+from cdpr_ti.apps.envelope import (drive_poses, margin_drive, path_arrival_times, path_speed_limits, progress_within,
+                                   tilt_paths)
 from cdpr_ti.apps.train import parse_targets
-from cdpr_ti.config import load_config, make_config
+from cdpr_ti.config import load_config
 
 GOAL_PROGRESS = 0.5  # m, the drive goal's progress
 
@@ -62,27 +62,15 @@ def drive_best_paths(cfg, anchors, paths, target, points, accel, floor, share) -
     of the limits in the simulator (drive mode, as configured); its drive quality, predicted progress (m, mean)
     and largest |alpha|, |beta| over valid points (rad)."""
     dcfg = drive_config(cfg)
-    mech, env = dcfg.mechanism, dcfg.environment
-    base = mech.tension_min + mech.pretension_margin
-    floor = base if floor is None else max(floor, base)
-    margins = make_config(dcfg, overrides={"mechanism.tension_max": mech.tension_max - mech.pretension_margin})
     arc = target_arc(cfg, target, points)
     fine = np.linspace(arc[0], arc[-1], 40 * points)  # the drive's timing on a fine grid: smooth rope commands
-    clock = np.arange(env.max_steps + 1) * env.control_period
     poses, predicted = [], []
     for a in anchors:
-        best = (-np.inf, None)
-        for path in paths:
-            limits = share * path_speed_limits(margins, a, path, target, arc, floor=floor, stretch=floor)
-            times = path_arrival_times(fine, np.interp(fine, arc, limits), accel)
-            reach = progress_within(fine, times, clock[-1])
-            if reach > best[0]:
-                best = (reach, path.poses(dcfg, target, np.interp(clock, times, fine)), path.toward_target(reach))
-        poses.append(best[1])
-        predicted.append(float(best[2]))
-    poses = np.stack(poses)
-    commands = rope_commands(dcfg, anchors, poses, np.full(poses.shape[:2], floor), every=1)
-    drives = drive(dcfg, PlannedController(dcfg, commands), anchors)
+        drives = [margin_drive(dcfg, a, path, target, arc, fine, accel, share, floor) + (path,) for path in paths]
+        best_poses, reach, path = max(drives, key=lambda d: d[1])
+        poses.append(best_poses)
+        predicted.append(float(path.toward_target(reach)))
+    drives = drive_poses(dcfg, anchors, np.stack(poses), floor)
     return {**quality(drives, target), "predicted": float(np.mean(predicted)),
             "tilt": float(np.abs(drives.poses[..., 3:5])[drives.valid].max())}
 

@@ -6,9 +6,9 @@ driving the path at its limits."""
 import numpy as np
 import pytest
 
-from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors
-from cdpr_ti.apps.envelope import TiltPath, path_arrival_times, path_speed_limits, progress_within, tilt_paths
-from cdpr_ti.apps.planner import PlannedController, rope_commands
+from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors
+from cdpr_ti.apps.envelope import (TiltPath, drive_poses, margin_drive, path_arrival_times, path_speed_limits,
+                                   progress_within, tilt_paths)
 from cdpr_ti.config import load_config, make_config
 from cdpr_ti.sim.geometry import euler_to_matrix, structure_matrix, tension_distribution
 
@@ -110,21 +110,11 @@ def test_the_simulator_drives_the_path_at_its_limits(tilt):
     limits are taken with stretch = floor) keep every point valid in the simulator and cover the predicted
     distance."""
     cfg = drive_config(load_config(preset="paper"), compensator=False)
-    mech, env = cfg.mechanism, cfg.environment
-    floor = mech.tension_min + mech.pretension_margin
-    lp_cfg = make_config(cfg, overrides={"mechanism.tension_max": mech.tension_max - mech.pretension_margin})
-    anchors = np.concatenate([np.asarray(mech.anchors)[None], evaluation_anchors(cfg, 2, 999)])
+    anchors = np.concatenate([np.asarray(cfg.mechanism.anchors)[None], evaluation_anchors(cfg, 2, 999)])
     path = TiltPath(0.0, tilt, sweep=0.25)
     arc, fine = np.linspace(0.0, 0.8, 41), np.linspace(0.0, 0.8, 801)
-    clock = np.arange(env.max_steps + 1) * env.control_period
-    poses = []
-    for a in anchors:
-        limits = path_speed_limits(lp_cfg, a, path, TARGET, arc, floor=floor, stretch=floor)
-        times = path_arrival_times(fine, 0.95 * np.interp(fine, arc, limits), accel=0.5)
-        poses.append(path.poses(cfg, TARGET, np.interp(clock, times, fine)))
-    poses = np.stack(poses)
-    commands = rope_commands(cfg, anchors, poses, np.full(poses.shape[:2], floor), every=1)
-    drives = drive(cfg, PlannedController(cfg, commands), anchors)
+    poses = np.stack([margin_drive(cfg, a, path, TARGET, arc, fine, accel=0.5, share=0.95)[0] for a in anchors])
+    drives = drive_poses(cfg, anchors, poses)
     assert drives.valid.all()
     np.testing.assert_allclose(drives.positions[:, -1], poses[:, -1, :3], atol=3e-3)
     assert np.all(poses[:, -1, 0] > 0.15)  # the check is not a crawl

@@ -173,6 +173,19 @@ def test_string_overrides_reach_the_config():
     assert cfg.environment.observation.include_actions is True
 
 
+def test_null_sets_a_field_back_to_none_and_a_field_that_needs_a_value_says_so():
+    cfg = load_config(preset="robust", overrides=["environment.winch_acceleration=null",
+                                                  "environment.action_meaning=rope_step"])
+    assert load_config(preset="robust").environment.winch_acceleration == 0.3
+    assert cfg.environment.winch_acceleration is None
+    with pytest.raises(ConfigError) as excinfo:  # the robust preset's agent commands the winch's acceleration
+        load_config(preset="robust", overrides=["environment.winch_acceleration=null"])
+    assert "winch_acceleration" in str(excinfo.value)
+    with pytest.raises(ConfigError) as excinfo:
+        load_config(overrides=["mechanism.mass=null"])
+    assert excinfo.value.problems[0][0] == "mechanism.mass"
+
+
 def test_mapping_overrides_reach_the_config():
     cfg = load_config(overrides={"simulation.substeps": 3, "compensator.mode": "off"})
     assert cfg.simulation.substeps == 3

@@ -13,7 +13,9 @@ Paths (:func:`tilt_paths`): straight lines from Pos0, toward the target or a hea
 platform tilts from Pos0's orientation to a held alpha, beta. :func:`path_arrival_times` times the fastest drive
 from rest under an acceleration limit, :func:`progress_within` the distance it covers in an episode. The best of
 these drives is what a controller that knows the robot exactly reaches on such a path; it is not a bound on
-every controller (a drive may curve, turn back and forth, or use inertia).
+every controller (a drive may curve, turn back and forth, or use inertia). :func:`margin_drive` times such a
+drive within the planner's tension margins and :func:`drive_poses` drives it in the simulator with the planner's
+rope commands.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 
-from cdpr_ti.apps.planner import velocity_profile
-from cdpr_ti.config import Config
+from cdpr_ti.apps.drive_quality import Drives, drive
+from cdpr_ti.apps.planner import PlannedController, rope_commands, velocity_profile
+from cdpr_ti.config import Config, make_config
 from cdpr_ti.sim.geometry import active_axes, gravity_wrench, pose_structure, rope_lengths, rotation_z
 
 FINITE_STEP = 1e-6  # m of arc for the central differences of the rope lengths
@@ -122,3 +125,34 @@ def progress_within(arc: np.ndarray, times: np.ndarray, duration: float) -> floa
     """m of ``arc`` (P,) m covered within ``duration`` s by a drive with arrival ``times`` (P,) s."""
     reached = np.isfinite(times)
     return float(np.interp(duration, times[reached], arc[reached]))
+
+
+def margin_floor(cfg: Config, floor: float | None = None) -> float:
+    """The planner's lowest tension, N: F_min + mechanism.pretension_margin, or ``floor`` where that is higher."""
+    base = cfg.mechanism.tension_min + cfg.mechanism.pretension_margin
+    return base if floor is None else max(floor, base)
+
+
+def margin_drive(cfg: Config, anchors: np.ndarray, path: TiltPath, target, arc: np.ndarray, fine: np.ndarray,
+                 accel: float, share: float = 0.95, floor: float | None = None) -> tuple[np.ndarray, float]:
+    """The fastest drive from rest along ``path`` toward ``target`` (3,) m for the robot with ``anchors`` (n, 3) m,
+    within the planner's margins (f >= :func:`margin_floor` + c dL/dt, f <= F_max - pretension_margin) at
+    ``share`` of its speed limits, accelerating at most ``accel`` m/s^2. The limits are taken at ``arc`` (P,) m
+    and the timing on the finer ``fine`` (Q,) m, so that the rope commands come out smooth.
+
+    Returns its poses (max_steps + 1, 6) on the control clock and the distance covered along the path, m."""
+    env = cfg.environment
+    floor = margin_floor(cfg, floor)
+    margins = make_config(cfg, overrides={"mechanism.tension_max": cfg.mechanism.tension_max - cfg.mechanism.pretension_margin})
+    limits = share * path_speed_limits(margins, anchors, path, target, arc, floor=floor, stretch=floor)
+    times = path_arrival_times(fine, np.interp(fine, arc, limits), accel)
+    clock = np.arange(env.max_steps + 1) * env.control_period
+    return path.poses(cfg, target, np.interp(clock, times, fine)), progress_within(fine, times, clock[-1])
+
+
+def drive_poses(cfg: Config, anchors: np.ndarray, poses: np.ndarray, floor: float | None = None) -> Drives:
+    """Drive robots with ``anchors`` (R, n, 3) m through ``poses`` (R, max_steps + 1, 6) in the simulator as
+    configured (pass :func:`cdpr_ti.apps.drive_quality.drive_config`'s), with the planner's rope commands for
+    tensions above :func:`margin_floor` (N)."""
+    commands = rope_commands(cfg, anchors, poses, np.full(poses.shape[:2], margin_floor(cfg, floor)), every=1)
+    return drive(cfg, PlannedController(cfg, commands), anchors)

@@ -38,13 +38,16 @@ def preset_dict(name: str) -> dict[str, Any]:
 
 
 def parse_override(item: str) -> tuple[list[str], Any]:
-    """``"a.b=value"`` -> (["a", "b"], value); the value is read as TOML, else kept as a string."""
+    """``"a.b=value"`` -> (["a", "b"], value); the value is read as TOML, else kept as a string; ``null`` is None
+    (TOML has no null: it sets a field back to None, e.g. a preset's environment.winch_acceleration)."""
     if "=" not in item:
         raise ConfigError([(item, "an override must look like section.field=value")])
     key, raw = item.split("=", 1)
     path = [p for p in key.strip().split(".") if p]
     if not path:
         raise ConfigError([(item, "an override must name a field, e.g. simulation.substeps=10")])
+    if raw.strip() == "null":
+        return path, None
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
