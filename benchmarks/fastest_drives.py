@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, quality
+from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors, quality
 from cdpr_ti.apps.envelope import (drive_poses, margin_drive, path_arrival_times, path_speed_limits, progress_within,
                                    tilt_paths)
 from cdpr_ti.apps.train import parse_targets
@@ -66,8 +66,8 @@ def drive_best_paths(cfg, anchors, paths, target, points, accel, floor, share) -
     fine = np.linspace(arc[0], arc[-1], 40 * points)  # the drive's timing on a fine grid: smooth rope commands
     poses, predicted = [], []
     for a in anchors:
-        drives = [margin_drive(dcfg, a, path, target, arc, fine, accel, share, floor) + (path,) for path in paths]
-        best_poses, reach, path = max(drives, key=lambda d: d[1])
+        candidates = [margin_drive(dcfg, a, path, target, arc, fine, accel, share, floor) + (path,) for path in paths]
+        best_poses, reach, path = max(candidates, key=lambda c: c[1])
         poses.append(best_poses)
         predicted.append(float(path.toward_target(reach)))
     drives = drive_poses(dcfg, anchors, np.stack(poses), floor)

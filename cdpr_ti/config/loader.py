@@ -43,15 +43,15 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     if "=" not in item:
         raise ConfigError([(item, "an override must look like section.field=value")])
     key, raw = item.split("=", 1)
-    path = [p for p in key.strip().split(".") if p]
+    path, raw = [p for p in key.strip().split(".") if p], raw.strip()
     if not path:
         raise ConfigError([(item, "an override must name a field, e.g. simulation.substeps=10")])
-    if raw.strip() == "null":
+    if raw == "null":
         return path, None
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
+        value = raw
     return path, value
 
 
