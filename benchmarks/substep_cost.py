@@ -1,12 +1,15 @@
 """What the integrator's substeps cost: training and evaluation wall time per substep count, same process.
 
-    python benchmarks/substep_cost.py [--substeps 2,8] [--total-steps 30000] [--repeats 2] [--set KEY=VALUE ...]
+    python benchmarks/substep_cost.py [--substeps 2,8] [--total-steps 30000] [--repeats 2] [--evaluations-only]
+                                      [--set KEY=VALUE ...]
 
 Trains ``--total-steps`` transitions (with its drive-quality evaluations) once per substep count and repeat,
 interleaved so that a machine's load drifts over all of them alike, after one untimed warm-up training per count
 (Taichi compiles a kernel per substep count). Prints the median wall time of each and its ratio to the first count,
 the same for driving a 16-cell robustness grid (50 robots per cell, zero actions, the compensator on: an
-evaluation's workload), and one control step of 64 and of 300 robots timed alone. Ratios within one process hold
+evaluation's workload), and one control step of 64 and of 300 robots timed alone. With ``--evaluations-only`` the
+counts are ``training.eval_substeps`` (the drive-quality evaluations' step; the training robots keep
+``simulation.substeps``), and the grid and kernel columns are taken at that step. Ratios within one process hold
 as ratios on other machines; the absolute times do not.
 """
 
@@ -24,7 +27,7 @@ from rich.table import Table
 
 from cdpr_ti.apps.drive_quality import drive_config, evaluation_anchors, still_controller
 from cdpr_ti.apps.robustness import CORNER_AXES, drive_cells
-from cdpr_ti.apps.train import train
+from cdpr_ti.apps.train import scoring_config, train
 from cdpr_ti.config import load_config
 from cdpr_ti.envs.robots import make_sim
 
@@ -57,33 +60,37 @@ def main() -> None:
     parser.add_argument("--substeps", default="2,8")
     parser.add_argument("--total-steps", type=int, default=30_000)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--evaluations-only", action="store_true",
+                        help="vary training.eval_substeps (the evaluations' step) instead of simulation.substeps")
     parser.add_argument("--set", dest="sets", action="append", default=[], help="config override KEY=VALUE")
     args = parser.parse_args()
     counts = [int(v) for v in args.substeps.split(",")]
-    cfgs = {s: load_config(overrides=[*args.sets, f"simulation.substeps={s}", f"training.total_steps={args.total_steps}"])
+    field = "training.eval_substeps" if args.evaluations_only else "simulation.substeps"
+    cfgs = {s: load_config(overrides=[*args.sets, f"{field}={s}", f"training.total_steps={args.total_steps}"])
             for s in counts}
+    scored = {s: scoring_config(cfg) for s, cfg in cfgs.items()}  # the evaluations' configuration
     walls: dict[int, list[float]] = {s: [] for s in counts}
     grids: dict[int, list[float]] = {s: [] for s in counts}
     with tempfile.TemporaryDirectory() as tmp:
         for s in counts:  # warm-up: compile this count's kernels
-            train(load_config(overrides=[*args.sets, f"simulation.substeps={s}", "training.total_steps=2000",
+            train(load_config(overrides=[*args.sets, f"{field}={s}", "training.total_steps=2000",
                                          "agent.learning_starts=500", "training.eval_every=1000"]), Path(tmp) / f"warm{s}")
-            grid_seconds(cfgs[s], robots=2)
+            grid_seconds(scored[s], robots=2)
         for rep in range(args.repeats):
             for s in counts:
                 start = time.perf_counter()
                 train(cfgs[s], Path(tmp) / f"s{s}_r{rep}")
                 walls[s].append(time.perf_counter() - start)
-                grids[s].append(grid_seconds(cfgs[s]))
+                grids[s].append(grid_seconds(scored[s]))
     base, grid_base = statistics.median(walls[counts[0]]), statistics.median(grids[counts[0]])
     table = Table(title=f"Training {args.total_steps:,} transitions with evaluations, and a {len(GRID_CELLS)}-cell grid "
-                        f"of 50 robots each; median of {args.repeats}, same process")
+                        f"of 50 robots each; median of {args.repeats}, same process; counts: {field}")
     for col in ("substeps", "training wall s", "ratio", "grid wall s", "ratio", "kernel ms, 64 robots", "kernel ms, 300 robots"):
         table.add_column(col, justify="right")
     for s in counts:
         wall, grid = statistics.median(walls[s]), statistics.median(grids[s])
         table.add_row(str(s), f"{wall:.1f}", f"{wall / base:.2f}", f"{grid:.1f}", f"{grid / grid_base:.2f}",
-                      f"{kernel_seconds(cfgs[s], 64) * 1e3:.2f}", f"{kernel_seconds(cfgs[s], 300) * 1e3:.2f}")
+                      f"{kernel_seconds(scored[s], 64) * 1e3:.2f}", f"{kernel_seconds(scored[s], 300) * 1e3:.2f}")
     Console(width=120).print(table)
 
 

@@ -9,7 +9,8 @@ Trains one agent per target and seed with the default configuration (or --preset
 rows (``training.eval_robots`` robots of ``training.eval_seed``, drive-mode constraints and compensator): the
 first row whose latest, averaged or slow-averaged actor meets training.goal (by default: valid points >= 98%, directionality
 >= 0.9, progress >= 0.5 m) gives the time and steps to reach it; if none does, the best row is reported. The best
-policy is then checked on 100 held-out robots (seed 999) at the nominal physics, with the issue's full nominal
+policy is then checked on 100 held-out robots (seed 999) at the nominal physics (at ``training.eval_substeps``
+where set, the step that chose it), with the issue's full nominal
 bar (also <= 2 drives under 150 points and |alpha|, |beta| <= 0.3 rad over valid points); with --grid also on the
 default robustness grid (worst cell, cells with >= 95% valid and >= 0.4 m). Per target: every seed, the mean and
 the worst over seeds. With one target and one seed and unless --no-anchor-comparison, the same budget (steps) is
@@ -40,7 +41,7 @@ from cdpr_ti import run_dir as rd
 from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL, drive_config, evaluation_anchors, policy_controller
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_grid
-from cdpr_ti.apps.train import meets_goal, parse_targets, row_qualities, train
+from cdpr_ti.apps.train import meets_goal, parse_targets, row_qualities, scoring_config, train
 from cdpr_ti.config import load_config
 
 NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most, beside training.goal's at-least figures
@@ -67,8 +68,9 @@ def run_one(overrides: list[str], run_dir: Path, preset: str | None = None) -> d
 
 
 def held_out_nominal(cfg, agent) -> dict:
-    """The agent on 100 held-out robots (seed 999) at the nominal physics: quality plus max |alpha|, |beta| (rad)."""
-    dcfg = drive_config(cfg)
+    """The agent on 100 held-out robots (seed 999) at the nominal physics, at ``training.eval_substeps`` where set
+    (the step that chose the policy): quality plus max |alpha|, |beta| (rad)."""
+    dcfg = drive_config(scoring_config(cfg))
     cell = {"reading": cfg.simulation.damping_rate, "damping": cfg.mechanism.rope_damping,
             "stiffness": cfg.mechanism.rope_stiffness, **NOMINAL_CELL}
     row = drive_cells(dcfg, policy_controller(agent.act), evaluation_anchors(dcfg, 100, 999), [cell])[0]

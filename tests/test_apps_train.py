@@ -14,10 +14,12 @@ from cdpr_ti import load_config
 from cdpr_ti import run_dir as rd
 from cdpr_ti.agent import Agent
 import cdpr_ti.apps.train as train_module
-from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, still_controller
-from cdpr_ti.apps.train import (TrainingDiverged, evaluate_policy, row_qualities, score, selection_rank, train,
-                                training_config, unvaried_rope_model)
+from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality, still_controller
+from cdpr_ti.apps.train import (TrainingDiverged, evaluate_policy, row_qualities, score, scoring_config, selection_rank,
+                                train, training_config, unvaried_rope_model)
+from cdpr_ti.config import make_config
 from cdpr_ti.envs import CDPRVectorEnv
+from cdpr_ti.envs.robots import resolved_substeps
 from cdpr_ti.envs.observation import ObservationBuilder
 from cli.main import app
 
@@ -61,7 +63,7 @@ def assert_run_agrees(run):
     _, best_steps, best_actor, best_quality = max(candidates, key=lambda c: c[0])  # the first of equals
     assert (summary["best"]["steps"], summary["best"]["actor"]) == (best_steps, best_actor)
     assert rd.load_checkpoint(run)["best"] == summary["best"]
-    again = evaluate_policy(cfg, Agent.load(run, "best").act, cfg.training.eval_robots, cfg.training.eval_seed)
+    again = evaluate_policy(scoring_config(cfg), Agent.load(run, "best").act, cfg.training.eval_robots, cfg.training.eval_seed)
     assert score(again, floor) == pytest.approx(score(best_quality, floor), abs=1e-9)
     return rows, summary
 
@@ -379,3 +381,23 @@ def test_training_episodes_can_outlast_the_drives_that_score_them():
     envs.close()
     assert truncated_at == 20  # 0.5 s at Ts = 25 ms
     assert drive(drive_config(cfg), still_controller, evaluation_anchors(cfg, 2, 0)).max_steps == 10  # 0.25 s
+
+
+def test_the_evaluations_that_choose_the_policy_drive_at_training_eval_substeps(tmp_path):
+    """training.eval_substeps: best_policy.pt's recorded drive quality is what it drives at that integrator step on
+    the evaluation robots, not at the training's own step (which the training robots keep)."""
+    cfg = load_config(overrides=[*LIFE, "training.eval_substeps=16"])
+    assert resolved_substeps(training_config(cfg)) == 2 and resolved_substeps(scoring_config(cfg)) == 16
+    summary = train(cfg, tmp_path / "run")
+    assert_run_agrees(tmp_path / "run")
+    act = Agent.load(tmp_path / "run", "best").act
+    tr = cfg.training
+
+    def driven_at(substeps):
+        dcfg = drive_config(make_config(cfg, overrides={"simulation.substeps": substeps}))
+        return quality(drive(dcfg, policy_controller(act), evaluation_anchors(dcfg, tr.eval_robots, tr.eval_seed)),
+                       cfg.environment.target)
+
+    fine, coarse = driven_at(16), driven_at(2)
+    assert summary["best"]["progress"] == pytest.approx(fine["progress"], rel=1e-9, abs=1e-12)
+    assert abs(coarse["progress"] - fine["progress"]) > 1e-6  # the two steps drive apart: the check can fail

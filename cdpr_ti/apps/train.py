@@ -101,6 +101,13 @@ def row_qualities(row: dict) -> dict[str, dict]:
     return {"latest": row, **{name: row[name] for name in ("averaged", "slow_averaged") if name in row}}
 
 
+def scoring_config(cfg: Config) -> Config:
+    """The configuration a training's drive-quality evaluations drive with: ``cfg`` at ``training.eval_substeps``
+    integrator substeps where set (the training's own robots keep ``simulation.substeps``)."""
+    substeps = cfg.training.eval_substeps
+    return cfg if substeps is None else make_config(cfg, overrides={"simulation.substeps": substeps})
+
+
 def evaluate_policy(cfg: Config, act, robots: int, seed: int) -> dict:
     """Drive quality of ``act`` on ``robots`` unknown robots (seeded set) with drive constraints and compensator."""
     dcfg = drive_config(cfg)
@@ -189,7 +196,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
     ckpt = rd.load_checkpoint(run_dir) if resume else None  # on the CPU: the generator state must stay there
     torch.manual_seed(tr.seed)
     gen = torch.Generator().manual_seed(tr.seed)
-    tcfg = training_config(cfg)
+    tcfg, scfg = training_config(cfg), scoring_config(cfg)
     nominal = np.repeat(np.asarray(cfg.mechanism.anchors)[None], tr.num_envs, 0)
     env = CDPRVectorEnv(tr.num_envs, config=tcfg, autoreset_mode="same_step",
                         anchors=nominal if tr.anchors == "fixed" else None)
@@ -328,10 +335,10 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
                 candidates["slow_averaged"] = Policy(agent.norm, slow_actor)
             acts = {name: (lambda o, p=p: p(torch.as_tensor(o, device=device)).cpu().numpy()) for name, p in candidates.items()}
             with torch.no_grad():
-                scored = {name: evaluate_policy(cfg, act, tr.eval_robots, tr.eval_seed) for name, act in acts.items()}
+                scored = {name: evaluate_policy(scfg, act, tr.eval_robots, tr.eval_seed) for name, act in acts.items()}
                 if tr.selection == "robust":  # the nominally best candidate of this evaluation, in the corner cells
                     name = max(scored, key=lambda n: score(scored[n], tr.best_valid_floor))
-                    scored[name].update(corner_cells(cfg, acts[name], tr.selection_robots, tr.eval_seed))
+                    scored[name].update(corner_cells(scfg, acts[name], tr.selection_robots, tr.eval_seed))
             latest_quality = scored["latest"]
             row = {"steps": steps, "episodes": episodes, "wall_s": wall_s(),
                    "recent_return": float(np.mean(returns[-100:])) if returns else None, **latest_quality,

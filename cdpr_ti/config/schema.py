@@ -30,6 +30,16 @@ def _substeps_value(value):
     return value
 
 
+def _optional_substeps_value(value):
+    """training.eval_substeps: None (simulation.substeps), or a value of simulation.substeps."""
+    if value is None:
+        return value
+    try:
+        return _substeps_value(value)
+    except ValueError:
+        raise ValueError(f"must be null (simulation.substeps), 'auto' or an integer from 1 to 10000, got {value!r}") from None
+
+
 class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
@@ -423,6 +433,12 @@ class Training(Section):
         "episodes also show the agent where a fast drive ends (past the target, at the workspace's edge); the "
         "drive-quality evaluations keep environment.episode_duration.")
     eval_every: Annotated[int, Field(ge=1)] = Field(25_000, description="Transitions between drive-quality evaluations.")
+    eval_substeps: Annotated[int | Literal["auto"] | None, BeforeValidator(_optional_substeps_value)] = Field(
+        None, description="Integrator substeps of the drive-quality evaluations (and of the corner cells under "
+        "selection = 'robust'), which choose best_policy.pt and end a run at the goal; 1 to 10000, 'auto', or None: "
+        "simulation.substeps, as training. Agents that drive along F_min score more valid points at converged "
+        "physics than at 'auto' (64 substeps: docs/robustness.md, *The nominal figures at converged physics*); "
+        "the training itself keeps simulation.substeps.")
     checkpoint_every: Annotated[int, Field(ge=1)] = Field(50_000, description="Transitions between checkpoints.")
     eval_robots: Annotated[int, Field(ge=1)] = Field(300, description="Robots in each drive-quality evaluation.")
     best_valid_floor: Annotated[float, Field(ge=0, le=1)] = Field(
