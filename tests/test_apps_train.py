@@ -401,3 +401,37 @@ def test_the_evaluations_that_choose_the_policy_drive_at_training_eval_substeps(
     fine, coarse = driven_at(16), driven_at(2)
     assert summary["best"]["progress"] == pytest.approx(fine["progress"], rel=1e-9, abs=1e-12)
     assert abs(coarse["progress"] - fine["progress"]) > 1e-6  # the two steps drive apart: the check can fail
+
+
+def test_a_training_tilt_limit_ends_training_episodes_past_it_while_drives_score_as_configured():
+    """training.tilt_limit: a training episode ends at the first step whose |alpha| or |beta| exceeds it (the
+    tilt read from a drive without the limit), the observations before it are those without the limit (their
+    scaling is mechanism.pose_bounds'), and the drives that score a policy keep their points past it."""
+    limit = 0.002  # rad: reeling in rope 4 tilts the nominal robot past it after a few steps, long before slack
+    cfg = load_config(preset="paper", overrides={"environment.episode_duration": 1.0, "training.tilt_limit": limit})
+    action = np.zeros((1, 8), dtype=np.float32)
+    action[0, 4] = 0.3
+    nominal = np.asarray(cfg.mechanism.anchors)[None]
+    reference = drive(drive_config(cfg), lambda task, step: action, nominal)
+    tilt = np.abs(reference.poses[0, :, 3:5]).max(axis=1)
+    first_past = int(np.argmax(tilt > limit))
+    assert 1 < first_past < reference.valid_steps[0]  # the drive scored as configured goes on past the tilt
+
+    def episode(config):
+        envs = CDPRVectorEnv(1, config=config, anchors=nominal, autoreset_mode="same_step")
+        observations = [envs.reset(seed=0)[0]]
+        for step in range(1, first_past + 1):
+            obs, _, terminated, _, _ = envs.step(action)
+            observations.append(obs)
+            if terminated[0]:
+                break
+        envs.close()
+        return step, terminated[0], observations
+
+    ended_at, ended, limited = episode(training_config(cfg))
+    assert ended and ended_at == first_past
+    unlimited = make_config(cfg, overrides={"training.tilt_limit": None})
+    _, ended_without, free = episode(training_config(unlimited))
+    assert not ended_without
+    for a, b in zip(limited[:-1], free[:-1]):  # the terminating step's observation is the next episode's first
+        np.testing.assert_array_equal(a, b)

@@ -244,6 +244,7 @@ def test_unknown_section_is_reported():
         ("simulation.substeps=20000", "simulation.substeps", "'auto' or an integer from 1 to 10000"),
         ("simulation.substeps=fast", "simulation.substeps", "'auto' or an integer from 1 to 10000"),
         ("training.eval_substeps=0", "training.eval_substeps", "'auto' or an integer from 1 to 10000"),
+        ("training.tilt_limit=-0.3", "training.tilt_limit", "greater than 0"),
         ("mechanism.mass=-1", "mechanism.mass", "greater than 0"),
         ("environment.control_period=0", "environment.control_period", "greater than 0"),
         ("mechanism.rope_damping=-5", "mechanism.rope_damping", "greater than or equal to 0"),

@@ -9,7 +9,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from cdpr_ti.config import Config
-from cdpr_ti.envs.task import compensator_active, compensator_command
+from cdpr_ti.envs.task import compensator_active, compensator_command, constraint_bounds
 from cdpr_ti.envs.robots import RobotSampler, make_sim
 from cdpr_ti.sim.model import RUNNING
 
@@ -28,7 +28,7 @@ class RolloutSummary:
     pretension_mean: np.ndarray  # (n,)
     pose_min: np.ndarray  # (6,)
     pose_max: np.ndarray  # (6,)
-    valid_fraction: float  # points with every tension in [F_min, F_max] and the pose inside Pos0 +- Pos_b
+    valid_fraction: float  # points with every tension in [F_min, F_max] and the pose within constraint_bounds about Pos0
     unstable: int
     seconds: float
 
@@ -56,7 +56,7 @@ def rollout(
     n = cfg.mechanism.num_cables
     rng = np.random.default_rng(seed)
     mech = cfg.mechanism
-    pose0, bounds = np.asarray(mech.initial_pose), np.asarray(mech.pose_bounds)
+    pose0, bounds = np.asarray(mech.initial_pose), constraint_bounds(cfg)
     t_min, t_max = np.full(n, np.inf), np.full(n, -np.inf)
     t_sum = np.zeros(n)
     p_min, p_max = np.full(6, np.inf), np.full(6, -np.inf)

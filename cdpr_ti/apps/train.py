@@ -53,7 +53,7 @@ class Progress:
 def training_config(cfg: Config) -> Config:
     """The environment settings while training: ``training.termination``, compensator per ``training.compensator``,
     fixed nominal anchors or per-episode redraws as ``training.anchors`` says, episodes of
-    ``training.episode_duration`` where set."""
+    ``training.episode_duration`` and the tilt limit ``training.tilt_limit`` where set."""
     tr = cfg.training
     overrides = {
         "environment.termination": tr.termination,
@@ -63,6 +63,8 @@ def training_config(cfg: Config) -> Config:
     }
     if tr.episode_duration is not None:
         overrides["environment.episode_duration"] = tr.episode_duration
+    if tr.tilt_limit is not None:
+        overrides["environment.tilt_limit"] = tr.tilt_limit
     return make_config(cfg, overrides=overrides)
 
 

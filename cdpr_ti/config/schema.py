@@ -279,6 +279,11 @@ class Environment(Section):
         "+-action_bound), so the agent commands the winch's acceleration and its speed is the previous action of "
         "the observation. Needs winch_acceleration.")
     target: Vec3 = Field([0.8, 0.0, 0.75], description="Target position of the platform frame origin for the reward, m.")
+    tilt_limit: Positive | None = Field(
+        None, description="A pose constraint beside Pos0 +- Pos_b: |alpha - alpha0| and |beta - beta0| at most this, "
+        "rad (a point beyond it is not valid and, with termination 'drive', ends the episode). Unlike a narrower "
+        "mechanism.pose_bounds it leaves the observation's scaling alone. None: Pos_b alone. training.tilt_limit "
+        "sets it for the training episodes only.")
     termination: Literal["train", "drive"] = Field(
         "train",
         description="'train': an episode ends only when a tension exceeds F_max; 'drive': also when a tension falls "
@@ -428,6 +433,10 @@ class Training(Section):
         "drive", description="Termination while training: 'drive' (all constraints) or the paper's 'train' (F_max only)."
     )
     compensator: bool = Field(True, description="Run the tension compensator in the training loop too (paper: only when driving).")
+    tilt_limit: Positive | None = Field(
+        None, description="environment.tilt_limit for the training episodes only, rad: with termination 'drive' an "
+        "episode ends where |alpha| or |beta| exceeds it, while the drive-quality evaluations and `cdpr-ti evaluate` "
+        "score drives as configured (None: environment.tilt_limit).")
     episode_duration: Positive | None = Field(
         None, description="Training episode length, s (None: environment.episode_duration). Longer than the drive, "
         "episodes also show the agent where a fast drive ends (past the target, at the workspace's edge); the "

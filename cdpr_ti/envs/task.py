@@ -53,6 +53,15 @@ def action_for_step(cfg: Config, step: np.ndarray, previous: np.ndarray) -> np.n
     return np.clip((np.clip(step, -1.0, 1.0) - previous) / most, -1.0, 1.0)
 
 
+def constraint_bounds(cfg: Config) -> np.ndarray:
+    """The pose constraint, (6,) m and rad about Pos0: mechanism.pose_bounds with |alpha| and |beta| within
+    environment.tilt_limit where set."""
+    bounds = np.asarray(cfg.mechanism.pose_bounds, dtype=float)
+    if cfg.environment.tilt_limit is not None:
+        bounds[3:5] = np.minimum(bounds[3:5], cfg.environment.tilt_limit)
+    return bounds
+
+
 def compensator_active(cfg: Config) -> bool:
     mode = cfg.compensator.mode
     return mode == "always" or (mode == "drive" and cfg.environment.termination == "drive")
@@ -133,7 +142,7 @@ class DriveTask:
         self.n = mech.num_cables
         self.axes = list(active_axes(mech.dof))
         self.pose0 = np.asarray(mech.initial_pose, dtype=float)
-        self.pose_bounds = np.asarray(mech.pose_bounds, dtype=float)
+        self.bounds = constraint_bounds(cfg)
         self.target = np.asarray(env.target, dtype=float)
         self.max_steps = env.max_steps
         self.observations = ObservationBuilder(cfg, num_envs)
@@ -214,7 +223,7 @@ class DriveTask:
         mech = self.cfg.mechanism
         over = (tension > mech.tension_max).any(axis=1)
         under = (tension < mech.tension_min).any(axis=1)
-        outside = (np.abs(pose - self.pose0) > self.pose_bounds)[:, self.axes].any(axis=1)
+        outside = (np.abs(pose - self.pose0) > self.bounds)[:, self.axes].any(axis=1)
         failed = status != RUNNING
         if self.cfg.environment.termination == "drive":
             terminated = over | under | outside | failed
