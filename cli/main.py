@@ -193,18 +193,19 @@ def train(
     robots = sorted({c.training.eval_robots for c, _ in jobs})
     title = f"{', '.join(map(str, robots))} unknown robots" if robots else "unknown robots"
     table = Table(title=f"Drive quality ({title}, drive constraints, compensator; best: latest, averaged or slow-averaged actor)")
-    for col in ("run", "valid points", f"drives {SHORT_DRIVE_LABEL}", "directionality", "progress (m)", "wall (s)"):
+    for col in ("run", "valid points", f"drives {SHORT_DRIVE_LABEL}", "directionality", "progress (m)", "max tilt (rad)", "wall (s)"):
         table.add_column(col, justify="right")
     for _, folder, s in trained:
         table.add_row(str(folder), f"{s.get('valid_fraction', float('nan')):.1%}", str(s.get("short_drives", "-")),
-                      f"{s.get('directionality', float('nan')):.2f}", f"{s.get('progress', float('nan')):.3f}", f"{s['wall_s']:.0f}")
+                      f"{s.get('directionality', float('nan')):.2f}", f"{s.get('progress', float('nan')):.3f}",
+                      f"{s.get('max_tilt', float('nan')):.2f}", f"{s['wall_s']:.0f}")
         if s.get("best"):
             b = s["best"]
             corners = f", {b['corner_cells_met']} of 16 corner cells" if "corner_cells_met" in b else ""
             table.add_row(f"  best @ {b['steps']:,} ({b.get('actor', 'latest')}{corners})", f"{b['valid_fraction']:.1%}", str(b["short_drives"]),
-                          f"{b['directionality']:.2f}", f"{b['progress']:.3f}", "")
+                          f"{b['directionality']:.2f}", f"{b['progress']:.3f}", f"{b.get('max_tilt', float('nan')):.2f}", "")
         if s.get("stopped_at_goal"):
-            table.add_row(f"  stopped at {s['steps']:,}: best meets training.goal", "", "", "", "", "")
+            table.add_row(f"  stopped at {s['steps']:,}: best meets training.goal", "", "", "", "", "", "")
     out.print(table)
     by_target: dict[tuple, dict] = {}
     for job_cfg, folder, s in trained:
@@ -232,6 +233,8 @@ def _train_one(job_cfg, folder: Path, resume: bool) -> dict:
             info = f"ep {p.episodes} | {p.steps_per_second:,.0f} steps/s | return {p.recent_return:.1f}"
             if q:
                 info += f" | valid {q['valid_fraction']:.1%} dir {q['directionality']:.2f} prog {q['progress']:.2f} m"
+                if "max_tilt" in q:
+                    info += f" tilt {q['max_tilt']:.2f} rad"
             bar.update(task, completed=p.steps, total=p.total, info=info)
 
         try:

@@ -67,3 +67,13 @@ def test_the_still_controller_brings_the_winches_to_rest_as_fast_as_they_may(mea
         speeds.append(task.last_action[0, 0])
     np.testing.assert_allclose(speeds[:5], [4 * most, 3 * most, 2 * most, most, 0.0], atol=1e-12)
     np.testing.assert_allclose(speeds[5:], 0.0)
+
+
+def test_max_tilt_is_the_largest_alpha_or_beta_over_valid_points_only():
+    drives = drives_of(np.stack([straight([1, 0, 0], 0.002, 120), straight([1, 0, 0], 0.002, 200)]), [120, 200])
+    drives.poses[0, :121, 4] = np.linspace(0.0, 0.2, 121)  # beta up to 0.2 rad at its last valid point (120) ...
+    drives.poses[0, 121:, 4] = 0.9  # ... and far over it once invalid: not counted
+    drives.poses[1, 50, 3] = -0.25  # alpha's magnitude counts
+    assert quality(drives, (0.8, 0.0, 0.75))["max_tilt"] == pytest.approx(0.25)
+    drives.poses[0, 120, 4] = -0.3
+    assert quality(drives, (0.8, 0.0, 0.75))["max_tilt"] == pytest.approx(0.3)

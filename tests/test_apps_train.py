@@ -287,6 +287,26 @@ def test_a_small_training_beats_the_untrained_agent(tmp_path):
     assert [r["steps"] for r in rows] == [120000]
 
 
+def test_a_goal_with_short_drives_and_tilt_holds_them_at_most_and_ranks_policies_within_the_tilt_first():
+    from cdpr_ti.apps.train import meets_goal
+
+    fast_tilted = {"valid_fraction": 0.99, "short_drives": 3, "directionality": 0.95, "progress": 0.52, "max_tilt": 0.5}
+    level = {"valid_fraction": 0.985, "short_drives": 2, "directionality": 0.95, "progress": 0.50, "max_tilt": 0.29}
+    paper = load_config().training
+    assert paper.goal.short_drives is None and paper.goal.max_tilt is None
+    assert meets_goal(fast_tilted, paper.goal) and meets_goal(level, paper.goal)
+    bar = load_config(overrides=["training.goal.short_drives=2", "training.goal.max_tilt=0.3"]).training
+    assert not meets_goal(fast_tilted, bar.goal) and meets_goal(level, bar.goal)
+    assert not meets_goal({**level, "short_drives": 3}, bar.goal)
+    older = {k: v for k, v in level.items() if k != "max_tilt"}  # a quality from a run before max_tilt was scored
+    assert meets_goal(older, paper.goal) and not meets_goal(older, bar.goal)
+    # Without a tilt in the goal the farther policy ranks first; with it, the one within the tilt.
+    assert selection_rank(fast_tilted, paper) > selection_rank(level, paper)
+    assert selection_rank(level, bar) > selection_rank(fast_tilted, bar) > selection_rank(older, bar)
+    assert score(level, 0.98, 0.3) == (True, pytest.approx(0.985 * 0.50))
+    assert score(fast_tilted, 0.98, 0.3) == (False, pytest.approx(0.99 * 0.52))
+
+
 def test_best_policy_is_kept_with_its_score(tmp_path):
     assert score({"valid_fraction": 0.5, "progress": 0.4}) == (True, pytest.approx(0.2))
     assert score({"valid_fraction": 0.9, "progress": -0.1}) == (True, 0.0)

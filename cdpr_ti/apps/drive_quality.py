@@ -103,9 +103,12 @@ def drive(cfg: Config, controller: Controller, anchors: np.ndarray, frame_yaw: f
 
 def quality(drives: Drives, target) -> dict[str, float]:
     """valid_fraction (of planned points), short_drives (fewer than SHORT_DRIVE_SHARE of the planned points valid: < 150 of 200), directionality (mean cosine
-    between each drive's displacement and the direction to the target), progress (mean displacement along it, m).
+    between each drive's displacement and the direction to the target), progress (mean displacement along it, m),
+    max_tilt (the largest |alpha| or |beta| over every drive's valid points, rad).
     Displacements are taken at each drive's last valid point."""
     valid_steps = drives.valid_steps
+    up_to_last_valid = np.arange(drives.max_steps + 1)[None, :] <= valid_steps[:, None]  # (R, T + 1)
+    tilt = np.abs(drives.poses[..., 3:5]).max(axis=2)
     start = drives.positions[:, 0]
     end = drives.positions[np.arange(len(start)), valid_steps]
     direction = np.asarray(target, dtype=float) - start
@@ -118,4 +121,5 @@ def quality(drives: Drives, target) -> dict[str, float]:
         "short_drives": int((valid_steps < SHORT_DRIVE_SHARE * drives.max_steps).sum()),
         "directionality": float(cos.mean()),
         "progress": float((disp * direction).sum(1).mean()),
+        "max_tilt": float(tilt[up_to_last_valid].max()),
     }

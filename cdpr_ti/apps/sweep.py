@@ -160,7 +160,8 @@ def evaluation_metrics(groups: dict[str, dict]) -> dict[str, float]:
 
 
 def _quality(prefix: str, q: dict | None) -> dict[str, float]:
-    return {f"{prefix}.{k}": q[k] for k in ("valid_fraction", "short_drives", "directionality", "progress") if q and k in q}
+    return {f"{prefix}.{k}": q[k] for k in ("valid_fraction", "short_drives", "directionality", "progress", "max_tilt")
+            if q and k in q}
 
 
 def run_trial(payload: dict, on_progress: Callable[[int, int, str], None] | None = None) -> dict:

@@ -68,18 +68,21 @@ def training_config(cfg: Config) -> Config:
     return make_config(cfg, overrides=overrides)
 
 
-def score(q: dict, valid_floor: float = 0.0) -> tuple[bool, float]:
+def score(q: dict, valid_floor: float = 0.0, tilt_ceiling: float | None = None) -> tuple[bool, float]:
     """Rank of a policy's drive quality (higher is better): policies with at least ``valid_floor`` of their
-    points valid come first; within each side, valid fraction times progress toward the target (m)."""
-    return q["valid_fraction"] >= valid_floor, q["valid_fraction"] * max(q["progress"], 0.0)
+    points valid, and tilting no more than ``tilt_ceiling`` rad where given (a quality without max_tilt, from an
+    older run, counts as over it), come first; within each side, valid fraction times progress toward the target (m)."""
+    within = tilt_ceiling is None or q.get("max_tilt", math.inf) <= tilt_ceiling
+    return q["valid_fraction"] >= valid_floor and within, q["valid_fraction"] * max(q["progress"], 0.0)
 
 
 def selection_rank(q: dict, training) -> tuple:
     """Rank of a scored candidate ``q`` (a drive-quality dict) for best_policy.pt under ``training.selection``
     (``training``: a configuration's training section; higher is better). 'nominal':
-    :func:`score`; 'robust': first the cells meeting the grid bar among the nominal one and the 16 corner cells
-    (-1 for a candidate not driven in the corners), then :func:`score`."""
-    nominal = score(q, training.best_valid_floor)
+    :func:`score` with ``best_valid_floor`` and the goal's ``max_tilt``; 'robust': first the cells meeting the grid
+    bar among the nominal one and the 16 corner cells (-1 for a candidate not driven in the corners), then as
+    'nominal'."""
+    nominal = score(q, training.best_valid_floor, training.goal.max_tilt)
     if training.selection == "nominal":
         return nominal
     cells = q["corner_cells_met"] + meets(q) if "corner_cells_met" in q else -1
@@ -93,8 +96,13 @@ def run_to_keep(bests: dict, training) -> object:
 
 
 def meets_goal(q: dict, goal) -> bool:
-    """Whether drive quality ``q`` meets ``goal`` (a configuration's ``training.goal``): each figure at least."""
-    return all(q[name] >= value for name, value in goal.model_dump().items())
+    """Whether drive quality ``q`` meets ``goal`` (a configuration's ``training.goal``): valid fraction,
+    directionality and progress at least, short drives and tilt at most where the goal sets them (a quality
+    without max_tilt, from an older run, does not meet a tilt)."""
+    at_least = all(q[name] >= getattr(goal, name) for name in ("valid_fraction", "directionality", "progress"))
+    at_most = all(q.get(name, math.inf) <= value for name in ("short_drives", "max_tilt")
+                  if (value := getattr(goal, name)) is not None)
+    return at_least and at_most
 
 
 def row_qualities(row: dict) -> dict[str, dict]:
@@ -339,7 +347,7 @@ def train(cfg: Config | None, run_dir: Path, resume: bool = False, on_progress: 
             with torch.no_grad():
                 scored = {name: evaluate_policy(scfg, act, tr.eval_robots, tr.eval_seed) for name, act in acts.items()}
                 if tr.selection == "robust":  # the nominally best candidate of this evaluation, in the corner cells
-                    name = max(scored, key=lambda n: score(scored[n], tr.best_valid_floor))
+                    name = max(scored, key=lambda n: score(scored[n], tr.best_valid_floor, tr.goal.max_tilt))
                     scored[name].update(corner_cells(scfg, acts[name], tr.selection_robots, tr.eval_seed))
             latest_quality = scored["latest"]
             row = {"steps": steps, "episodes": episodes, "wall_s": wall_s(),

@@ -417,6 +417,12 @@ class DriveGoal(Section):
         0.9, description="Mean cosine between each drive's displacement and the direction to the target, at least."
     )
     progress: float = Field(0.5, description="Mean displacement toward the target, at least, m.")
+    short_drives: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="Drives with fewer than 150 of 200 points valid, at most, of the evaluation's "
+        "training.eval_robots (None: not part of the goal).")
+    max_tilt: Positive | None = Field(
+        None, description="Largest |alpha| or |beta| over the valid points of every drive, at most, rad (None: not "
+        "part of the goal). Where set, best_policy.pt also ranks the policies within it before those over it.")
 
 
 class Training(Section):
