@@ -3,7 +3,8 @@
 States: disconnected -> connected -> tared -> ready -> driving -> holding (a drive ended normally) or fault (a limit,
 a device or an operator stopped it). A controlled stop holds the rope lengths and latches the reason; from
 ``fault`` nothing moves again until :meth:`SafetyMonitor.reset`. The limits are the drive constraints of
-``cdpr-ti evaluate`` (tensions in [F_min, F_max], pose inside Pos0 +- Pos_b on the robot's axes), so a rig drive
+``cdpr-ti evaluate`` (tensions in [F_min, F_max], pose inside Pos0 +- Pos_b on the robot's axes, |alpha| and |beta|
+within environment.tilt_limit where set), so a rig drive
 stops at the same point where an evaluated drive stops counting, plus what only a rig has: stale data, a winch
 that does not follow, an overrunning loop.
 """
@@ -20,6 +21,7 @@ import numpy as np
 
 from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.config import Config
+from cdpr_ti.envs.task import constraint_bounds
 from cdpr_ti.sim.geometry import active_axes
 from rig.errors import RigError
 
@@ -76,14 +78,15 @@ class Limits:
 
     @classmethod
     def from_config(cls, cfg: Config, period: float) -> Limits:
-        """``cfg.rig.safety``, every None taken from the mechanism (the drive constraints of evaluation)."""
+        """``cfg.rig.safety``, every None taken from the mechanism (the drive constraints of evaluation); the tilt
+        within environment.tilt_limit where set, as an evaluated drive's."""
         mech, safety = cfg.mechanism, cfg.rig.safety
         stale = safety.stale_periods * period
         return cls(
             tension_min=mech.tension_min if safety.tension_min is None else safety.tension_min,
             tension_max=mech.tension_max if safety.tension_max is None else safety.tension_max,
             pose0=np.asarray(mech.initial_pose, dtype=float),
-            pose_bounds=np.asarray(mech.pose_bounds if safety.pose_bounds is None else safety.pose_bounds, dtype=float),
+            pose_bounds=constraint_bounds(cfg, safety.pose_bounds),
             axes=tuple(active_axes(mech.dof)),
             stale_after=stale,
             pose_stale_after=cfg.rig.camera.max_pose_age if cfg.rig.pose_source == "camera" else stale,

@@ -51,6 +51,21 @@ def test_pose_bounds_apply_per_axis_around_pos0():
         assert "outside" in lim.constraint_violation(f, outside)
 
 
+@pytest.mark.parametrize("rig_bounds", [None, [0.1, 0.2, 0.3, 0.4, 0.5, 0.6]])
+def test_the_tilt_stays_within_environment_tilt_limit_as_in_evaluation(rig_bounds):
+    lim = limits(**{"environment.tilt_limit": 0.25, "rig.safety.pose_bounds": rig_bounds})
+    bounds = np.array(PAPER.mechanism.pose_bounds if rig_bounds is None else rig_bounds, dtype=float)
+    assert np.array_equal(lim.pose_bounds[[0, 1, 2, 5]], bounds[[0, 1, 2, 5]])
+    assert np.array_equal(lim.pose_bounds[3:5], np.minimum(bounds[3:5], 0.25))
+    pose0, f = np.array(PAPER.mechanism.initial_pose), np.full(8, 20.0)
+    for axis in (3, 4):
+        inside, outside = pose0.copy(), pose0.copy()
+        inside[axis] += 0.249
+        outside[axis] -= 0.251
+        assert lim.constraint_violation(f, inside) is None
+        assert ("alpha", "beta")[axis - 3] in lim.constraint_violation(f, outside)
+
+
 def test_staleness_and_tracking():
     lim = limits()
     assert lim.staleness(0.001, 0.049) is None

@@ -44,7 +44,8 @@ class RigSafety(Section):
     tension_min: NonNegative | None = Field(None, description="Stop below this tension, N (None: mechanism.tension_min).")
     tension_max: Positive | None = Field(None, description="Stop above this tension, N (None: mechanism.tension_max).")
     pose_bounds: Vec6 | None = Field(
-        None, description="Stop outside mechanism.initial_pose +- this, m and rad (None: mechanism.pose_bounds)."
+        None, description="Stop outside mechanism.initial_pose +- this, m and rad (None: mechanism.pose_bounds); "
+        "|alpha| and |beta| also within environment.tilt_limit where set, as in evaluation."
     )
     stale_periods: Positive = Field(
         2.0, description="Stop when a tension or pose reading is older than this many periods (camera pose: "

@@ -53,10 +53,10 @@ def action_for_step(cfg: Config, step: np.ndarray, previous: np.ndarray) -> np.n
     return np.clip((np.clip(step, -1.0, 1.0) - previous) / most, -1.0, 1.0)
 
 
-def constraint_bounds(cfg: Config) -> np.ndarray:
-    """The pose constraint, (6,) m and rad about Pos0: mechanism.pose_bounds with |alpha| and |beta| within
-    environment.tilt_limit where set."""
-    bounds = np.asarray(cfg.mechanism.pose_bounds, dtype=float)
+def constraint_bounds(cfg: Config, pose_bounds=None) -> np.ndarray:
+    """The pose constraint, (6,) m and rad about Pos0: mechanism.pose_bounds (or ``pose_bounds`` (6,) where given)
+    with |alpha| and |beta| within environment.tilt_limit where set."""
+    bounds = np.array(cfg.mechanism.pose_bounds if pose_bounds is None else pose_bounds, dtype=float)
     if cfg.environment.tilt_limit is not None:
         bounds[3:5] = np.minimum(bounds[3:5], cfg.environment.tilt_limit)
     return bounds
