@@ -382,10 +382,12 @@ def _print_evaluation(result) -> None:
           lambda m: [f"{m['valid_fraction']:.1%}", str(m["short_drives"]), f"{m['directionality']:.2f}",
                      f"{m['progress']:.3f}", f"{m['heading_deg']:+.0f}" if "heading_deg" in m else "",
                      f"{m['rope_speed'] * 1e3:.2f}"])
-    table("Tensions (all driven points) and orientation (valid points)",
-          ["driver", f"in [{mech.tension_min:g}, {mech.tension_max:g}] N", "min..max N", "alpha rad", "beta rad", "gamma rad"],
-          lambda m: [f"{m['in_range']:.1%}", f"{m['tension_min']:.0f}..{m['tension_max']:.0f}", _range(m["alpha_min"], m["alpha_max"]),
-                     _range(m["beta_min"], m["beta_max"]), _range(m["gamma_min"], m["gamma_max"])])
+    table("Tensions (all driven points), why drives ended early, orientation (valid points)",
+          ["driver", f"in [{mech.tension_min:g}, {mech.tension_max:g}] N", "min..max N", "ended: F_min/F_max/pose/other",
+           "alpha rad", "beta rad", "gamma rad"],
+          lambda m: [f"{m['in_range']:.1%}", f"{m['tension_min']:.0f}..{m['tension_max']:.0f}",
+                     "/".join(str(m[f"ends_{cause}"]) for cause in ("below_min", "above_max", "outside_pose", "other")),
+                     _range(m["alpha_min"], m["alpha_max"]), _range(m["beta_min"], m["beta_max"]), _range(m["gamma_min"], m["gamma_max"])])
     cover = Table(title=f"Workspace coverage by each group's valid points ({ev.coverage_cell:g} m x-y cells)", title_justify="left")
     for col in ("group", "valid", "progress m", "cells", "share", "evenness"):
         cover.add_column(col, justify="left" if col == "group" else "right")
@@ -395,7 +397,8 @@ def _print_evaluation(result) -> None:
     out.print(cover)
     out.print(f"{len(result.sets)} drivers x {ev.robots} robots in {result.seconds:.1f} s. valid: points before a drive's first "
               "violated constraint; heading: azimuth of the mean displacement; in range: all driven points, also after a "
-              "violation; evenness: spread of the valid points over 8 directions around Pos0 (1 = even).")
+              "violation; ended: drives whose first violation broke that constraint (two at once count twice; other: none in "
+              "the recorded data, a simulator failure); evenness: spread of the valid points over 8 directions around Pos0 (1 = even).")
 
 
 @app.command()

@@ -56,6 +56,22 @@ def test_metrics_of_a_drive_that_violates_at_step_120():
     assert m["heading_deg"] == pytest.approx(0.0)
 
 
+def test_each_early_end_is_put_down_to_the_constraint_its_first_violating_point_breaks():
+    d = hand_made([[1, 0, 0]] * 5, 0.001, [50, 80, 120, 200, 150])
+    d.tensions[0, 51, 2] = MECH.tension_min - 0.1  # slack at its first invalid point
+    d.tensions[1, 81, 7] = MECH.tension_max + 0.1
+    d.tensions[1, 81, 0] = MECH.tension_min - 0.1  # ... and slack at once: both count
+    d.poses[2, 121, 4] = 0.31  # beta past a tilt limit of 0.3 rad (not past mechanism.pose_bounds)
+    d.tensions[3, 100, 1] = 0.0  # a drive that never violates counts under none, whatever it shows
+    # robot 4: invalid at point 151 with nothing out of range in the data: a simulator failure
+    tilt = np.array(MECH.pose_bounds, dtype=float)
+    tilt[3:5] = 0.3
+    m = drive_metrics(d, (0.8, 0.0, 0.75), MECH, pose_bounds=tilt)
+    assert [m[f"ends_{c}"] for c in ("below_min", "above_max", "outside_pose", "other")] == [2, 1, 1, 1]
+    m = drive_metrics(d, (0.8, 0.0, 0.75), MECH)  # the mechanism's bounds: the tilt of 0.31 rad is inside them
+    assert [m[f"ends_{c}"] for c in ("below_min", "above_max", "outside_pose", "other")] == [2, 1, 0, 2]
+
+
 def test_heading_of_drives_toward_plus_y_is_90_degrees():
     d = hand_made([[0, 1, 0], [0, 1, 0]], 0.001, [200, 50])
     assert drive_metrics(d, (0.0, 0.8, 0.75), MECH)["heading_deg"] == pytest.approx(90.0)

@@ -10,7 +10,7 @@ import numpy as np
 from cdpr_ti.config import Config, make_config
 from cdpr_ti.envs.task import DriveTask, action_for_step
 from cdpr_ti.envs.robots import draw_anchors
-from cdpr_ti.sim.geometry import pretension_for
+from cdpr_ti.sim.geometry import active_axes, pretension_for
 
 # Figure 7's short drive: fewer than 150 valid points of a 200-point drive (scaled to other drive lengths).
 SHORT_DRIVE_SHARE = 150 / 200
@@ -56,6 +56,24 @@ class Drives:
         ok = self.valid[:, 1:]
         first_bad = np.where(ok.all(axis=1), ok.shape[1], np.argmin(ok, axis=1))
         return first_bad.astype(np.int64)
+
+
+END_CAUSES = ("below_min", "above_max", "outside_pose", "other")
+
+
+def end_causes(drives: Drives, mechanism, pose_bounds) -> dict[str, int]:
+    """How many drives ended early on each constraint, read at each such drive's first violating point: a tension
+    below F_min, above F_max, the pose outside Pos0 +- ``pose_bounds`` (6,) m and rad (the driven constraint:
+    :func:`cdpr_ti.envs.task.constraint_bounds`), or none of these in the data (a simulator failure). A point
+    breaking two constraints counts under both; drives that never violate count under none."""
+    early = np.flatnonzero(drives.valid_steps < drives.max_steps)
+    point = drives.valid_steps[early] + 1
+    tension, pose = drives.tensions[early, point], drives.poses[early, point]
+    below = (tension < mechanism.tension_min).any(axis=1)
+    above = (tension > mechanism.tension_max).any(axis=1)
+    outside = (np.abs(pose - np.asarray(mechanism.initial_pose)) > np.asarray(pose_bounds))[:, list(active_axes(mechanism.dof))].any(axis=1)
+    return {"below_min": int(below.sum()), "above_max": int(above.sum()), "outside_pose": int(outside.sum()),
+            "other": int((~(below | above | outside)).sum())}
 
 
 def evaluation_anchors(cfg: Config, count: int, seed: int) -> np.ndarray:

@@ -21,10 +21,12 @@ import numpy as np
 
 from cdpr_ti.agent.policy import Agent
 from cdpr_ti.apps.baselines import ModelBasedController
-from cdpr_ti.apps.drive_quality import Drives, drive, drive_config, evaluation_anchors, policy_controller, quality
+from cdpr_ti.apps.drive_quality import (END_CAUSES, Drives, drive, drive_config, end_causes, evaluation_anchors,
+                                        policy_controller, quality)
 from cdpr_ti.atomic import atomic_write_bytes
 from cdpr_ti.config import Config, to_toml
 from cdpr_ti.config.loader import build_config
+from cdpr_ti.envs.task import constraint_bounds
 from cdpr_ti.sim.geometry import rotate_pose_z, rotation_z
 
 TRAJECTORY_FORMAT = 1
@@ -66,8 +68,12 @@ def in_robot_frame(drives: Drives, frame_yaw_deg: float) -> Drives:
     return Drives(poses, drives.tensions, drives.rope_commands, drives.valid, drives.anchors)
 
 
-def drive_metrics(drives: Drives, target, mechanism, frame_yaw_deg: float = 0.0) -> dict:
+def drive_metrics(drives: Drives, target, mechanism, frame_yaw_deg: float = 0.0, pose_bounds=None) -> dict:
     """The drive quality of :func:`quality` plus, for one driver on R robots:
+
+    ends_below_min / ends_above_max / ends_outside_pose / ends_other: the drives that ended early on each
+    constraint (:func:`cdpr_ti.apps.drive_quality.end_causes`, in the robot's frame; the pose against
+    ``pose_bounds`` (6,), default mechanism.pose_bounds);
 
     tension_min / tension_max (N) and in_range (fraction of all driven points, 1..T of every robot, with every
     tension in [F_min, F_max]) — over the whole horizon, also after a first violation; orientation ranges
@@ -94,6 +100,8 @@ def drive_metrics(drives: Drives, target, mechanism, frame_yaw_deg: float = 0.0)
         "rope_speed": float(rope_step[moving].mean()) if moving.any() else 0.0,
         "heading_deg": float(np.degrees(np.arctan2(mean_disp[1], mean_disp[0]))) if np.hypot(*mean_disp[:2]) > 1e-9 else 0.0,
     })
+    bounds = mechanism.pose_bounds if pose_bounds is None else pose_bounds
+    q.update({f"ends_{cause}": count for cause, count in end_causes(own, mechanism, bounds).items()})
     for j, name in enumerate(("alpha", "beta", "gamma")):
         q[f"{name}_min"], q[f"{name}_max"] = float(angles[:, j].min()), float(angles[:, j].max())
     return q
@@ -145,6 +153,7 @@ def group_metrics(sets: list[DriveSet], mechanism, cell: float) -> dict:
         "rope_speed": float(np.mean([s.metrics["rope_speed"] for s in sets])),
         "tension_min": min(s.metrics["tension_min"] for s in sets),
         "tension_max": max(s.metrics["tension_max"] for s in sets),
+        **{f"ends_{cause}": sum(s.metrics[f"ends_{cause}"] for s in sets) for cause in END_CAUSES},
     }
     for name in ("alpha", "beta", "gamma"):
         out[f"{name}_min"] = min(s.metrics[f"{name}_min"] for s in sets)
@@ -230,7 +239,7 @@ def evaluate(
             on_progress(k, len(jobs), f"{meta['group']}: {meta['label']}")
         drives = run()
         s = DriveSet(drives=drives, **meta)
-        s.metrics = drive_metrics(drives, s.target, cfg.mechanism, s.frame_yaw_deg)
+        s.metrics = drive_metrics(drives, s.target, cfg.mechanism, s.frame_yaw_deg, constraint_bounds(cfg))
         sets.append(s)
     if cfg.identification.evaluate_planner and agents:
         from cdpr_ti.apps.identify import planner_baselines
@@ -241,7 +250,7 @@ def evaluate(
         for group, label, kind, target, drives in planner_baselines(cfg, anchors, own):
             s = DriveSet(group=group, label=label, kind=kind, target=target, compensator=True, frame_yaw_deg=0.0,
                          speed=cfg.identification.planner.speed, drives=drives)
-            s.metrics = drive_metrics(drives, target, cfg.mechanism)
+            s.metrics = drive_metrics(drives, target, cfg.mechanism, pose_bounds=constraint_bounds(cfg))
             sets.append(s)
     if on_progress:
         on_progress(len(jobs), len(jobs), "done")
