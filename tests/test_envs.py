@@ -224,6 +224,20 @@ def test_shaped_reward_upper_band_smoothness_and_alive_terms():
     np.testing.assert_allclose(r, [2.0, -7.0])  # bonus only while the episode goes on; the end costs the penalty
 
 
+def test_the_tilt_excess_costs_only_beyond_tilt_free_on_the_larger_of_alpha_and_beta():
+    from cdpr_ti.envs.task import shaped_reward
+
+    cfg = load_config(preset="paper", overrides={"reward.shaped.tilt_excess": 400.0, "reward.shaped.tilt_free": 0.25,
+                                                 "reward.shaped.orientation": 0.0, "reward.shaped.progress": 0.0,
+                                                 "reward.shaped.tension": 0.0, "reward.shaped.alive": 0.0})
+    euler = np.array([[0.2, -0.24, 0.9],   # within: nothing (gamma, the yaw, is not a tilt)
+                      [0.3, -0.1, 0.0],    # alpha 0.05 over: 400 * 0.05^2 = 1
+                      [0.1, -0.35, 0.0],   # beta 0.1 over: 4
+                      [-0.35, 0.3, 0.0]])  # the larger counts once: 4
+    r = shaped_reward(cfg, np.full(4, 0.8), np.full(4, 0.8), 0.8, euler, np.full((4, 8), 50.0), np.zeros(4, dtype=bool))
+    np.testing.assert_allclose(r, [0.0, -1.0, -4.0, -4.0], atol=1e-12)
+
+
 # -- episode ends and autoreset --------------------------------------------------------------------
 
 

@@ -323,6 +323,7 @@ class ShapedReward(Section):
         - distance * dist_after / dist_initial
         - tension * mean_i(band violation of rope i) / band_scale
         - orientation * ||(alpha, beta, gamma)||^2
+        - tilt_excess * max(0, max(|alpha|, |beta|) - tilt_free)^2
         - smoothness * mean_i((a_i - a_prev_i)^2)
         + alive on every step that does not terminate
         - termination on the terminating step.
@@ -339,6 +340,10 @@ class ShapedReward(Section):
     )
     band_scale: Positive = Field(10.0, description="N.")
     orientation: float = 0.5
+    tilt_excess: NonNegative = Field(
+        0.0, description="Weight of the penalty on the tilt beyond tilt_free, per rad^2 (0: off). Unlike "
+        "environment.tilt_limit it ends no episode: the agent learns what follows a tilt and how to come back.")
+    tilt_free: NonNegative = Field(0.25, description="Tilt, rad, up to which tilt_excess costs nothing.")
     smoothness: float = Field(0.0, description="Weight of the penalty on the change of the normalized action.")
     alive: float = Field(
         1.0, description="Bonus per step that does not terminate (with discount gamma, termination then also costs "

@@ -92,6 +92,7 @@ def shaped_reward(cfg: Config, dist_before, dist_after, dist_initial, euler, ten
         - s.distance * dist_after / np.maximum(dist_initial, 1e-9)
         - s.tension * band
         - s.orientation * (euler**2).sum(axis=1)
+        - s.tilt_excess * np.maximum(np.abs(euler[:, :2]).max(axis=1) - s.tilt_free, 0.0) ** 2
         + s.alive * ~np.asarray(terminated, dtype=bool)
         - s.termination * terminated
     )
