@@ -71,7 +71,8 @@ def end_causes(drives: Drives, mechanism, pose_bounds) -> dict[str, int]:
     tension, pose = drives.tensions[early, point], drives.poses[early, point]
     below = (tension < mechanism.tension_min).any(axis=1)
     above = (tension > mechanism.tension_max).any(axis=1)
-    outside = (np.abs(pose - np.asarray(mechanism.initial_pose)) > np.asarray(pose_bounds))[:, list(active_axes(mechanism.dof))].any(axis=1)
+    off = np.abs(pose - np.asarray(mechanism.initial_pose)) > np.asarray(pose_bounds)  # (early drives, 6)
+    outside = off[:, list(active_axes(mechanism.dof))].any(axis=1)
     return {"below_min": int(below.sum()), "above_max": int(above.sum()), "outside_pose": int(outside.sum()),
             "other": int((~(below | above | outside)).sum())}
 
