@@ -44,7 +44,7 @@ from cdpr_ti.apps.robustness import GridAxes, drive_cells, meets, robustness_gri
 from cdpr_ti.apps.train import meets_goal, parse_targets, row_qualities, scoring_config, train
 from cdpr_ti.config import load_config
 
-NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most, beside training.goal's at-least figures
+NOMINAL_BAR = {"short_drives": 2, "max_tilt": 0.3}  # at most (of 100 robots), with training.goal's at-least figures
 PAPER_EPISODES, PAPER_WALL_S = 800, 30 * 60
 NOMINAL_CELL = {"sensors": "none", "delay": 0}  # with the configuration's own k, c and rope-law reading
 
@@ -74,7 +74,7 @@ def held_out_nominal(cfg, agent) -> dict:
     cell = {"reading": cfg.simulation.damping_rate, "damping": cfg.mechanism.rope_damping,
             "stiffness": cfg.mechanism.rope_stiffness, **NOMINAL_CELL}
     row = drive_cells(dcfg, policy_controller(agent.act), evaluation_anchors(dcfg, 100, 999), [cell])[0]
-    row["nominal_goal"] = meets_goal(row, cfg.training.goal) and all(row[k] <= v for k, v in NOMINAL_BAR.items())
+    row["nominal_goal"] = meets_goal(row, cfg.training.goal.model_copy(update=NOMINAL_BAR))
     return row
 
 

@@ -8,9 +8,9 @@ from typing import Callable
 import numpy as np
 
 from cdpr_ti.config import Config, make_config
-from cdpr_ti.envs.task import DriveTask, action_for_step
+from cdpr_ti.envs.task import DriveTask, action_for_step, constraint_violations
 from cdpr_ti.envs.robots import draw_anchors
-from cdpr_ti.sim.geometry import active_axes, pretension_for
+from cdpr_ti.sim.geometry import pretension_for
 
 # Figure 7's short drive: fewer than 150 valid points of a 200-point drive (scaled to other drive lengths).
 SHORT_DRIVE_SHARE = 150 / 200
@@ -68,11 +68,8 @@ def end_causes(drives: Drives, mechanism, pose_bounds) -> dict[str, int]:
     breaking two constraints counts under both; drives that never violate count under none."""
     early = np.flatnonzero(drives.valid_steps < drives.max_steps)
     point = drives.valid_steps[early] + 1
-    tension, pose = drives.tensions[early, point], drives.poses[early, point]
-    below = (tension < mechanism.tension_min).any(axis=1)
-    above = (tension > mechanism.tension_max).any(axis=1)
-    off = np.abs(pose - np.asarray(mechanism.initial_pose)) > np.asarray(pose_bounds)  # (early drives, 6)
-    outside = off[:, list(active_axes(mechanism.dof))].any(axis=1)
+    below, above, outside = constraint_violations(mechanism, np.asarray(pose_bounds), drives.tensions[early, point],
+                                                  drives.poses[early, point])
     return {"below_min": int(below.sum()), "above_max": int(above.sum()), "outside_pose": int(outside.sum()),
             "other": int((~(below | above | outside)).sum())}
 

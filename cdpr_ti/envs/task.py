@@ -62,6 +62,15 @@ def constraint_bounds(cfg: Config, pose_bounds=None) -> np.ndarray:
     return bounds
 
 
+def constraint_violations(mechanism, bounds: np.ndarray, tension: np.ndarray, pose: np.ndarray):
+    """Which of N points break each drive constraint: (below F_min, above F_max, pose outside Pos0 +- ``bounds``
+    (6,) on the robot's axes), each (N,) bool. tension (N, n) N, pose (N, 6) m and rad, in the robot's frame."""
+    under = (tension < mechanism.tension_min).any(axis=1)
+    over = (tension > mechanism.tension_max).any(axis=1)
+    off = np.abs(pose - np.asarray(mechanism.initial_pose)) > bounds
+    return under, over, off[:, list(active_axes(mechanism.dof))].any(axis=1)
+
+
 def compensator_active(cfg: Config) -> bool:
     mode = cfg.compensator.mode
     return mode == "always" or (mode == "drive" and cfg.environment.termination == "drive")
@@ -141,7 +150,6 @@ class DriveTask:
                                np.random.default_rng([cfg.randomization.seed, 1]))
         mech, env = cfg.mechanism, cfg.environment
         self.n = mech.num_cables
-        self.axes = list(active_axes(mech.dof))
         self.pose0 = np.asarray(mech.initial_pose, dtype=float)
         self.bounds = constraint_bounds(cfg)
         self.target = np.asarray(env.target, dtype=float)
@@ -221,10 +229,7 @@ class DriveTask:
         previous_action, self.last_action = self.last_action, action
         self.steps += 1
         pose, tension, status = self.pose(), self.sim.tension, self.sim.status
-        mech = self.cfg.mechanism
-        over = (tension > mech.tension_max).any(axis=1)
-        under = (tension < mech.tension_min).any(axis=1)
-        outside = (np.abs(pose - self.pose0) > self.bounds)[:, self.axes].any(axis=1)
+        under, over, outside = constraint_violations(self.cfg.mechanism, self.bounds, tension, pose)
         failed = status != RUNNING
         if self.cfg.environment.termination == "drive":
             terminated = over | under | outside | failed
