@@ -25,21 +25,21 @@ def _values(option: str, text: str | None, convert, default: tuple) -> tuple:
 
 
 def _print_grid(grid) -> None:
-    from cdpr_ti.apps.drive_quality import SHORT_DRIVE_LABEL
+    from cdpr_ti.apps.drive_quality import END_CAUSES, SHORT_DRIVE_LABEL
     from cdpr_ti.apps.robustness import meets, summary
 
     cfg = grid.config
     table = Table(title=f"Robustness grid: {cfg.evaluation.robots} robots (seed {cfg.evaluation.seed}), "
                         f"{cfg.environment.max_steps} steps; red: below 95% valid or 0.4 m", title_justify="left")
     for col in ("driver", "damping on", "c N s/m", "k N/m", "sensors", "delay", "valid", SHORT_DRIVE_LABEL,
-                "direction", "progress m", "max |α|,|β| rad"):
+                "direction", "progress m", "max |α|,|β| rad", "ended: F_min/F_max/pose/other"):
         table.add_column(col, justify="left" if col in ("driver", "damping on", "sensors") else "right")
     for r in grid.rows:
         style = None if meets(r) else "red"
         table.add_row(escape(r["driver"]), "de/dt" if r["reading"] == "elongation" else "dL/dt", f"{r['damping']:g}",
                       f"{r['stiffness']:g}", r["sensors"], str(r["delay"]), f"{r['valid_fraction']:.1%}",
                       str(r["short_drives"]), f"{r['directionality']:.2f}", f"{r['progress']:.3f}",
-                      f"{r['max_tilt']:.2f}", style=style)
+                      f"{r['max_tilt']:.2f}", "/".join(str(r[f"ends_{cause}"]) for cause in END_CAUSES), style=style)
     out.print(table)
     worst = Table(title=f"Per driver (wall time {grid.wall_s:.0f} s)", title_justify="left")
     for col in ("driver", "cells meeting the bar", "worst valid", "worst cell", "least progress m"):

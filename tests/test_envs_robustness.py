@@ -10,12 +10,13 @@ from typer.testing import CliRunner
 from cdpr_ti import load_config
 from cdpr_ti.config import make_config
 from cdpr_ti.apps.baselines import ModelBasedController
-from cdpr_ti.apps.drive_quality import drive, drive_config, evaluation_anchors, policy_controller, quality
+from cdpr_ti.apps.drive_quality import (END_CAUSES, drive, drive_config, end_causes, evaluation_anchors,
+                                        policy_controller, quality)
 from cdpr_ti.apps.robustness import GridAxes, drive_cells, tiled
 from cdpr_ti.envs.observation import ObservationBuilder
 from cdpr_ti.envs.robots import RobotSampler, draw_anchors, make_sim, resolved_substeps
 from cdpr_ti.envs.sensors import SensorSettings
-from cdpr_ti.envs.task import DriveTask, compensator_command
+from cdpr_ti.envs.task import DriveTask, compensator_command, constraint_bounds
 from cdpr_ti.sim.model import RobotPhysics
 
 RANDOM_PHYSICS = {
@@ -201,13 +202,14 @@ def test_compensator_acts_on_the_delayed_tension(paper):
 
 
 def test_grid_cells_batched_in_one_simulation_match_separate_drives():
-    """Two cells (k, c, reading, delay) in one batch against drive() of configurations with those values."""
+    """Two cells (k, c, reading, delay) in one batch against drive() of configurations with those values: the
+    metrics, and why the drives ended (end_causes on the recorded drives)."""
     base = load_config(preset="paper", overrides={"environment.episode_duration": 1.0})
     dcfg = drive_config(base)
-    anchors = evaluation_anchors(dcfg, 3, 9)
-    cells = [dict(reading="elongation", damping=300.0, stiffness=5e3, sensors="none", delay=2),
+    anchors = evaluation_anchors(dcfg, 6, 9)
+    cells = [dict(reading="elongation", damping=1000.0, stiffness=5e3, sensors="none", delay=2),
              dict(reading="geometric", damping=100.0, stiffness=2e4, sensors="none", delay=1)]
-    true_plan = lambda cfg: ModelBasedController(cfg, anchors, cfg.environment.target, 0.002)  # noqa: E731
+    true_plan = lambda cfg: ModelBasedController(cfg, anchors, cfg.environment.target, 0.003)  # noqa: E731
     rows = drive_cells(dcfg, tiled(true_plan(dcfg), len(cells)), anchors, cells)
     for cell, row in zip(cells, rows):
         alone = load_config(preset="paper", overrides={
@@ -216,9 +218,13 @@ def test_grid_cells_batched_in_one_simulation_match_separate_drives():
             "environment.sensors.pose_delay": cell["delay"], "environment.sensors.tension_delay": cell["delay"]})
         acfg = drive_config(alone)
         # The baseline plans with the evaluation's belief (nominal k, c, reading), as in the batch.
-        q = quality(drive(acfg, true_plan(dcfg), anchors), acfg.environment.target)
+        drives = drive(acfg, true_plan(dcfg), anchors)
+        q = quality(drives, acfg.environment.target)
         for key in ("valid_fraction", "short_drives", "directionality", "progress"):
             assert row[key] == pytest.approx(q[key], abs=1e-9), key
+        causes = end_causes(drives, acfg.mechanism, constraint_bounds(acfg))
+        assert {cause: row[f"ends_{cause}"] for cause in causes} == causes
+    assert rows[0]["ends_below_min"] > 0 and rows[0]["ends_above_max"] > 0 and rows[1]["ends_above_max"] > 0
 
 
 def test_an_agent_told_the_configured_rope_model_sees_it_in_every_cell_and_drives_the_cells_own():
@@ -271,6 +277,7 @@ def test_robustness_command_writes_table_json_and_png(tmp_path):
     data = json.loads((tmp_path / "g.json").read_text())
     assert len(data["rows"]) == 2 * 2 * 2  # 2 baselines x 2 readings x 2 delays
     assert {r["delay"] for r in data["rows"]} == {0, 1}
+    assert all({f"ends_{cause}" for cause in END_CAUSES} <= set(r) for r in data["rows"])
     assert (tmp_path / "g.png").read_bytes()[:4] == b"\x89PNG"
     assert "Robustness grid" in result.output
     assert GridAxes().cells().__len__() == 108
