@@ -62,14 +62,19 @@ END_CAUSES = ("below_min", "above_max", "outside_pose", "other")
 
 
 def end_causes(drives: Drives, mechanism, pose_bounds) -> dict[str, int]:
-    """How many drives ended early on each constraint, read at each such drive's first violating point: a tension
-    below F_min, above F_max, the pose outside Pos0 +- ``pose_bounds`` (6,) m and rad (the driven constraint:
-    :func:`cdpr_ti.envs.task.constraint_bounds`), or none of these in the data (a simulator failure). A point
-    breaking two constraints counts under both; drives that never violate count under none."""
+    """How many drives ended early on each constraint, read at each such drive's first violating point
+    (:func:`count_end_causes`); drives that never violate count under none."""
     early = np.flatnonzero(drives.valid_steps < drives.max_steps)
     point = drives.valid_steps[early] + 1
-    below, above, outside = constraint_violations(mechanism, np.asarray(pose_bounds), drives.tensions[early, point],
-                                                  drives.poses[early, point])
+    return count_end_causes(mechanism, pose_bounds, drives.tensions[early, point], drives.poses[early, point])
+
+
+def count_end_causes(mechanism, pose_bounds, tension: np.ndarray, pose: np.ndarray) -> dict[str, int]:
+    """Of M drives whose first violating points are ``tension`` (M, n) N and ``pose`` (M, 6) m and rad, how many
+    had a tension below F_min, above F_max, the pose outside Pos0 +- ``pose_bounds`` (6,) (the driven constraint:
+    :func:`cdpr_ti.envs.task.constraint_bounds`), or none of these in the data (a simulator failure), keyed by
+    :data:`END_CAUSES`. A point breaking two constraints counts under both."""
+    below, above, outside = constraint_violations(mechanism, np.asarray(pose_bounds), tension, pose)
     return {"below_min": int(below.sum()), "above_max": int(above.sum()), "outside_pose": int(outside.sum()),
             "other": int((~(below | above | outside)).sum())}
 

@@ -22,13 +22,13 @@ import numpy as np
 
 from cdpr_ti.apps.baselines import ModelBasedController
 from cdpr_ti.apps.planner import PlannedController
-from cdpr_ti.apps.drive_quality import (END_CAUSES, SHORT_DRIVE_SHARE, Controller, drive_config, evaluation_anchors,
-                                        policy_controller)
+from cdpr_ti.apps.drive_quality import (SHORT_DRIVE_SHARE, Controller, count_end_causes, drive_config,
+                                        evaluation_anchors, policy_controller)
 from cdpr_ti.atomic import atomic_write_text
 from cdpr_ti.config import Config
 from cdpr_ti.envs.observation import configured_rope_model
 from cdpr_ti.envs.sensors import SensorSettings
-from cdpr_ti.envs.task import DriveTask, constraint_violations
+from cdpr_ti.envs.task import DriveTask
 from cdpr_ti.sim.model import RobotPhysics
 
 READINGS = ("geometric", "elongation")  # rope damping on dL/dt / on the total elongation rate (winch speed included)
@@ -106,7 +106,7 @@ def drive_cells(cfg: Config, controller: Controller, anchors: np.ndarray, cells:
     """Drive the robots ``anchors`` (R, n, 3) in every cell with ``controller`` (for R * len(cells) robots,
     cell-major) in one simulation of ``cfg`` (a drive configuration); one metrics dict per cell, with
     ``ends_<cause>`` for each of :data:`cdpr_ti.apps.drive_quality.END_CAUSES`: the drives that ended early on that
-    constraint at their first violating point (as :func:`cdpr_ti.apps.drive_quality.end_causes` reads them).
+    constraint at their first violating point (:func:`cdpr_ti.apps.drive_quality.count_end_causes`).
     ``told_rope_model``: what an agent observing ``environment.observation.rope_model`` is told, its cell's rope
     model ('cell', an identified rig) or ``cfg``'s in every cell ('configured', a rig nobody identified)."""
     if told_rope_model not in TOLD_ROPE_MODELS:
@@ -123,29 +123,29 @@ def drive_cells(cfg: Config, controller: Controller, anchors: np.ndarray, cells:
     tilt = np.abs(task.pose()[:, 3:5]).max(axis=1)
     valid_steps = np.zeros(R * C, dtype=np.int64)
     running = np.ones(R * C, dtype=bool)  # no violation yet
-    ended = np.zeros((len(END_CAUSES), R * C), dtype=bool)  # per cause, the drives that first broke it
+    first_tension = np.zeros((R * C, cfg.mechanism.num_cables))  # N, and the pose, at each drive's first violation
+    first_pose = np.zeros((R * C, 6))
     for t in range(T):
         _, _, _, info = task.step(controller(task, t))
         first = running & ~info["valid"]
-        if first.any():
-            ended[:3, first] = np.stack(constraint_violations(task.cfg.mechanism, task.bounds, info["tension"][first],
-                                                              info["pose"][first]))
+        first_tension[first], first_pose[first] = info["tension"][first], info["pose"][first]
         running &= info["valid"]
         valid_steps += running
         end[running] = info["pose"][running, :3]
         tilt[running] = np.maximum(tilt[running], np.abs(info["pose"][running, 3:5]).max(axis=1))
         if on_step:
             on_step(t + 1, T)
-    ended[3] = ~running & ~ended[:3].any(axis=0)  # a simulator failure
     rows = []
     target = cfg.environment.target
     for i, cell in enumerate(cells):
         sl = slice(i * R, (i + 1) * R)
+        early = ~running[sl]
+        causes = count_end_causes(task.cfg.mechanism, task.bounds, first_tension[sl][early], first_pose[sl][early])
         directionality, progress = displacement_metrics(start[sl], end[sl], target)
         rows.append({**cell, "valid_fraction": float(valid_steps[sl].sum() / (R * T)),
                      "short_drives": int((valid_steps[sl] < SHORT_DRIVE_SHARE * T).sum()),
                      "directionality": directionality, "progress": progress, "max_tilt": float(tilt[sl].max()),
-                     **{f"ends_{cause}": int(ended[k, sl].sum()) for k, cause in enumerate(END_CAUSES)}})
+                     **{f"ends_{cause}": count for cause, count in causes.items()}})
     return rows
 
 
