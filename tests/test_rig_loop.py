@@ -96,7 +96,13 @@ def test_rig_drive_against_the_noise_free_twin_follows_the_simulated_drive_of_th
     assert first < 1e-6, first
     gap = np.abs(rig_drive.poses[0, points] - reference.poses[0, points]).max(axis=1)
     assert gap.max() < 2e-3, gap  # a slip costs about one step
-    np.testing.assert_allclose(rig_drive.tensions[0, points], reference.tensions[0, points], atol=2.0)
+    # A slipped tick shows the DAQ's previous sample: each logged tension row is the reference's at its point or at
+    # the point before (the rest sample at the first), to 2 N.
+    expected = reference.tensions[0, points]
+    before = np.concatenate([expected[:1], expected[:-1]])
+    rig_tensions = rig_drive.tensions[0, points]
+    off = np.minimum(np.abs(rig_tensions - expected).max(axis=1), np.abs(rig_tensions - before).max(axis=1))
+    assert off.max() < 2.0, (off.argmax(), rig_tensions[off.argmax()], expected[off.argmax()])
     np.testing.assert_allclose(rig_drive.rope_commands[0, points], reference.rope_commands[0, points], atol=2e-3)
     moved = np.linalg.norm(reference.positions[0, steps] - reference.positions[0, 0])
     assert moved > 1e-3  # the comparison is not of two robots standing still
